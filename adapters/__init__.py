@@ -1,0 +1,1 @@
+"""Bundled first-stage adapters (installed as ``trnet.adapters``)."""

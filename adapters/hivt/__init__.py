@@ -1,0 +1,1 @@
+"""HiVT adapter and pure-PyTorch port."""

@@ -1,0 +1,1 @@
+"""PGP adapter and pure-PyTorch port."""

@@ -1,0 +1,1 @@
+"""trnet.data: scene records, readers, windowing and batching."""

@@ -1,0 +1,461 @@
+"""Simulated interaction scenes from highway-env (``pip install trnet[sim]``).
+
+Three scenarios: ``intersection`` (intersection-v0, a 4-way unsignalised crossing with priority
+rules), ``roundabout`` (roundabout-v0, a two-lane ring with four entries) and ``merge``
+(merge-v0, a two-lane highway with an on-ramp). Each scene is one simulated episode:
+
+- **Rate.** The simulation is integrated at ``10 * substeps`` Hz and recorded at exactly 10 Hz
+  (``dt = 0.1`` s, one record per ``substeps`` integration steps). We step the road directly
+  (``road.act(); road.step(dt)``), not ``env.step``: this skips the observation and reward
+  computations (about 3x faster) and ignores the env's termination and truncation, so episodes
+  run as long as the window needs, crashes included.
+- **Traffic.** On top of each env's own initial vehicles we place extra IDM vehicles at reset
+  and keep spawning new ones at the road entries (each with a random reachable destination), and
+  remove vehicles that reach the end of an exit road. Vehicles that appear or leave mid-window
+  get ``valid = False`` outside their lifetime.
+- **Ego.** The env's controlled vehicle is one of the agents (id ``ego``); it gets a random
+  meta-action (faster / slower / lane change / idle) once per second from
+  ``numpy.random.default_rng``.
+- **Window.** After ``warmup`` seconds of simulation, ``past + future`` steps are recorded;
+  ``current_index = past - 1`` (so ``past`` counts the current step, as in Argoverse 1's 20/30).
+- **Targets.** Vehicles valid over the whole window that travel at least ``min_travel`` metres
+  and never crash inside it. Episodes without a target are rejected and counted in ``stats``.
+- **Map.** Every lane of the road network, sampled every ``lane_spacing`` metres along its
+  centre (``lane.position(s, 0)``), as ``LANE_CENTERLINE`` polylines.
+- **Determinism.** Episode ``e`` of env ``name`` under ``seed`` is reset with a seed drawn from
+  ``numpy.random.SeedSequence([seed, env_code, e])`` and takes its ego actions from
+  ``default_rng`` of the same sequence, so a scene depends only on ``(seed, name, e)``: the same
+  seed gives identical arrays, whatever other envs or how many scenes are generated with it, and
+  different seeds give independent episodes (``reset(seed=seed + e)`` would make the datasets of
+  seeds 0 and 1 share all but one episode). intersection-v0 overwrites IDMVehicle *class*
+  attributes at reset; we restore them before every reset so that env order never leaks.
+
+highway-env (and gymnasium) is imported lazily: ``import trnet.data.sim`` works without it.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Iterator, Sequence
+
+import numpy as np
+
+from trnet import point_types
+from trnet.data.scene import Scene
+
+DT = 0.1  # seconds per recorded step
+LaneIndex = tuple[str, str, int]
+
+
+@dataclass(frozen=True)
+class Traffic:
+    """How one env is populated (see the module docstring)."""
+
+    env_id: str
+    code: int  # a fixed number per env, part of every episode's seed
+    entries: tuple[LaneIndex, ...]  # lanes where new vehicles enter (at their start)
+    exits: tuple[str, ...]  # road end nodes where vehicles leave the scene
+    destinations: tuple[str, ...]  # route targets for new vehicles (a reachable one is drawn)
+    populate: tuple[tuple[str, str], ...]  # roads on which extra vehicles are placed at reset
+    extra_vehicles: int  # how many extra vehicles to try to place at reset
+    entry_rate: float  # expected new vehicles per second per entry (if the entry is clear)
+    speed: tuple[float, float]  # mean, std of a new vehicle's speed [m/s]
+    min_gap: float  # no new vehicle closer than this to another one [m]
+    config: dict[str, Any] = field(default_factory=dict)  # env config overrides
+
+
+_INTERSECTION_IN = tuple((f"o{i}", f"ir{i}", 0) for i in range(4))
+_RING = (("se", "ex"), ("ex", "ee"), ("ee", "nx"), ("nx", "ne"),
+         ("ne", "wx"), ("wx", "we"), ("we", "sx"), ("sx", "se"))  # fmt: skip
+_ROUNDABOUT_IN = (("ser", "ses", 0), ("eer", "ees", 0), ("ner", "nes", 0), ("wer", "wes", 0))
+
+TRAFFIC: dict[str, Traffic] = {
+    "intersection": Traffic(
+        env_id="intersection-v0",
+        code=1,
+        entries=_INTERSECTION_IN,
+        exits=("o0", "o1", "o2", "o3"),
+        destinations=("o0", "o1", "o2", "o3"),
+        populate=tuple(lane[:2] for lane in _INTERSECTION_IN),
+        extra_vehicles=4,
+        entry_rate=0.15,
+        speed=(8.0, 1.0),
+        min_gap=15.0,
+        config={"initial_vehicle_count": 10},
+    ),
+    "roundabout": Traffic(
+        env_id="roundabout-v0",
+        code=2,
+        entries=_ROUNDABOUT_IN,
+        exits=("exr", "sxr", "nxr", "wxr"),
+        destinations=("exr", "sxr", "nxr", "wxr"),
+        populate=_RING + tuple(lane[:2] for lane in _ROUNDABOUT_IN)
+        + (("ses", "se"), ("ees", "ee"), ("nes", "ne"), ("wes", "we")),
+        extra_vehicles=8,
+        entry_rate=0.15,
+        speed=(12.0, 2.0),
+        min_gap=12.0,
+    ),
+    "merge": Traffic(
+        env_id="merge-v0",
+        code=3,
+        entries=(("a", "b", 0), ("a", "b", 1), ("j", "k", 0)),
+        exits=("d",),
+        destinations=("d",),
+        populate=(("a", "b"), ("j", "k"), ("k", "b"), ("c", "d")),
+        extra_vehicles=8,
+        entry_rate=0.2,
+        speed=(26.0, 2.5),
+        min_gap=25.0,
+    ),
+}
+ENV_NAMES = tuple(TRAFFIC)
+
+
+def _require_highway_env() -> Any:
+    os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+    os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+    try:
+        import gymnasium
+        import highway_env  # noqa: F401  (registers the envs)
+    except ImportError as e:
+        raise ImportError(
+            "trnet.data.sim needs highway-env (and gymnasium): pip install 'trnet[sim]'"
+        ) from e
+    return gymnasium
+
+
+_IDM_DEFAULTS: dict[str, Any] = {}
+
+
+def _restore_vehicle_class_defaults() -> None:
+    """Undo intersection-v0's writes to IDMVehicle class attributes (snapshot on first call)."""
+    from highway_env.vehicle.behavior import IDMVehicle
+
+    names = ("DISTANCE_WANTED", "COMFORT_ACC_MAX", "COMFORT_ACC_MIN", "TIME_WANTED", "DELTA")
+    if not _IDM_DEFAULTS:
+        _IDM_DEFAULTS.update({n: getattr(IDMVehicle, n) for n in names})
+    for n, v in _IDM_DEFAULTS.items():
+        setattr(IDMVehicle, n, v)
+
+
+def episode_seeds(seed: int, name: str, episode: int) -> tuple[int, np.random.Generator]:
+    """The env reset seed and the action generator of one episode."""
+    ss = np.random.SeedSequence([int(seed), TRAFFIC[name].code, int(episode)])
+    reset_seed = int(ss.generate_state(1, dtype=np.uint32)[0] & 0x7FFFFFFF)
+    return reset_seed, np.random.default_rng(ss)
+
+
+class _Episode:
+    """One env episode stepped at ``10 * substeps`` Hz with our own traffic on top."""
+
+    def __init__(self, env: Any, traffic: Traffic, rng: np.random.Generator, substeps: int):
+        self.env, self.traffic, self.rng, self.substeps = env, traffic, rng, substeps
+        self.u = env.unwrapped
+        self.road = self.u.road
+        from highway_env import utils
+
+        self.vehicle_class = utils.class_from_path(self.u.config["other_vehicles_type"])
+        self.actions = list(self.u.action_type.actions_indexes.values())
+        self.ids: dict[int, str] = {}
+        self.keep: list[Any] = []  # hold references so that id() stays unique
+        self.steps = 0
+
+    def agent_id(self, v: Any) -> str:
+        key = id(v)
+        if key not in self.ids:
+            self.keep.append(v)
+            ego = v in self.u.controlled_vehicles
+            self.ids[key] = "ego" if ego else f"v{len(self.ids)}"
+        return self.ids[key]
+
+    # --- traffic -----------------------------------------------------------------------------
+    def _clear(self, position: np.ndarray, gap: float) -> bool:
+        return all(np.linalg.norm(v.position - position) >= gap for v in self.road.vehicles)
+
+    def _destination(self, lane_index: LaneIndex) -> str | None:
+        net = self.road.network
+        ok = []
+        for d in self.traffic.destinations:
+            try:
+                if net.shortest_path(lane_index[1], d):
+                    ok.append(d)
+            except KeyError:
+                continue
+        return ok[int(self.rng.integers(len(ok)))] if ok else None
+
+    def _add(self, lane_index: LaneIndex, s: float) -> bool:
+        lane = self.road.network.get_lane(lane_index)
+        if not self._clear(lane.position(s, 0.0), self.traffic.min_gap):
+            return False
+        mean, std = self.traffic.speed
+        speed = max(1.0, mean + std * float(self.rng.normal()))
+        v = self.vehicle_class.make_on_lane(self.road, lane_index, longitudinal=s, speed=speed)
+        dest = self._destination(lane_index)
+        if dest is not None:
+            v.plan_route_to(dest)
+        v.randomize_behavior()
+        self.road.vehicles.append(v)
+        return True
+
+    def populate(self) -> None:
+        graph = self.road.network.graph
+        for _ in range(self.traffic.extra_vehicles):
+            frm, to = self.traffic.populate[int(self.rng.integers(len(self.traffic.populate)))]
+            lane_id = int(self.rng.integers(len(graph[frm][to])))
+            length = self.road.network.get_lane((frm, to, lane_id)).length
+            s = float(self.rng.uniform(0.0, max(0.0, length - 5.0)))
+            self._add((frm, to, lane_id), s)
+
+    def spawn_and_clear(self) -> None:
+        p = self.traffic.entry_rate * DT
+        for entry in self.traffic.entries:
+            if self.rng.uniform() < p:
+                self._add(entry, float(self.rng.uniform(0.0, 3.0)))
+        leaving = []
+        for v in self.road.vehicles:
+            if v in self.u.controlled_vehicles or v.lane_index[1] not in self.traffic.exits:
+                continue
+            s, _ = v.lane.local_coordinates(v.position)
+            if s >= v.lane.length - 5.0:
+                leaving.append(v)
+        for v in leaving:
+            self.road.vehicles.remove(v)
+
+    # --- stepping ----------------------------------------------------------------------------
+    def step(self) -> None:
+        """Advance 0.1 s: a new ego action every second, ``substeps`` integration steps."""
+        if self.steps % 10 == 0 and self.u.controlled_vehicles:
+            self.u.action_type.act(self.actions[int(self.rng.integers(len(self.actions)))])
+        for _ in range(self.substeps):
+            self.road.act()
+            self.road.step(DT / self.substeps)
+        self.spawn_and_clear()
+        self.steps += 1
+
+    def snapshot(self) -> dict[str, tuple[float, float, float, bool]]:
+        return {
+            self.agent_id(v): (float(v.position[0]), float(v.position[1]), float(v.heading),
+                               bool(v.crashed))
+            for v in self.road.vehicles
+        }  # fmt: skip
+
+
+def sample_lanes(network: Any, spacing: float) -> tuple[list[np.ndarray], list[str]]:
+    """Every lane's centre sampled every ``spacing`` metres (both ends included): ``[P_i,2]``."""
+    polylines, ids = [], []
+    for (frm, to, i), lane in network.lanes_dict().items():
+        n = max(2, math.ceil(lane.length / spacing) + 1)
+        s = np.linspace(0.0, lane.length, n)
+        pts = np.array([lane.position(float(x), 0.0) for x in s], dtype=np.float32)
+        polylines.append(pts.reshape(n, 2))
+        ids.append(f"{frm}-{to}-{i}")
+    return polylines, ids
+
+
+def _tracks(
+    frames: list[dict[str, tuple[float, float, float, bool]]],
+) -> tuple[list[str], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Frames of ``{id: (x, y, heading, crashed)}`` -> ids, ``[A,T,2]``, ``[A,T]`` x3."""
+    ids: list[str] = []
+    for f in frames:
+        ids.extend(k for k in f if k not in ids)
+    index = {k: a for a, k in enumerate(ids)}
+    A, T = len(ids), len(frames)
+    pos = np.zeros((A, T, 2), np.float32)
+    head = np.zeros((A, T), np.float32)
+    valid = np.zeros((A, T), bool)
+    crashed = np.zeros((A, T), bool)
+    for t, f in enumerate(frames):
+        for k, (x, y, h, c) in f.items():
+            a = index[k]
+            pos[a, t] = (x, y)
+            head[a, t] = math.atan2(math.sin(h), math.cos(h))
+            valid[a, t], crashed[a, t] = True, c
+    return ids, pos, head, valid, crashed
+
+
+def select_targets(
+    positions: np.ndarray, valid: np.ndarray, crashed: np.ndarray, min_travel: float
+) -> np.ndarray:
+    """Agents valid at every step, never crashed, with path length >= ``min_travel``: ``[K]``."""
+    steps = np.linalg.norm(np.diff(positions, axis=1), axis=-1).sum(axis=1)  # [A]
+    ok = valid.all(axis=1) & ~crashed.any(axis=1) & (steps >= min_travel)
+    return np.flatnonzero(ok).astype(np.int64)
+
+
+@dataclass
+class SimOptions:
+    """Generation settings shared by every env (see the module docstring)."""
+
+    past: int = 20
+    future: int = 30
+    warmup: float = 2.0  # seconds simulated before the window starts
+    substeps: int = 1  # integration steps per 0.1 s record step
+    lane_spacing: float = 2.0  # metres between map points along a lane
+    min_travel: float = 2.0  # metres a target must travel over the window
+
+    def __post_init__(self) -> None:
+        if self.past < 1 or self.future < 1:
+            raise ValueError(f"past/future: expected >= 1, got {self.past}/{self.future}")
+        if self.substeps < 1:
+            raise ValueError(f"substeps: expected >= 1, got {self.substeps}")
+        if self.lane_spacing <= 0:
+            raise ValueError(f"lane_spacing: expected > 0, got {self.lane_spacing}")
+
+
+def make_env(name: str, substeps: int = 1) -> Any:
+    """A headless highway-env env for ``name`` (one of :data:`ENV_NAMES`)."""
+    if name not in TRAFFIC:
+        raise ValueError(f"env: expected one of {ENV_NAMES}, got {name!r}")
+    gym = _require_highway_env()
+    freq = 10 * substeps
+    cfg = {"simulation_frequency": freq, "policy_frequency": 10, **TRAFFIC[name].config}
+    return gym.make(TRAFFIC[name].env_id, config=cfg)
+
+
+def simulate_episode(
+    env: Any, name: str, seed: int, episode: int, opts: SimOptions
+) -> Scene | None:
+    """One scene from episode ``episode`` of ``env`` (made by :func:`make_env`); ``None`` when
+    it has no target."""
+    import highway_env
+
+    traffic = TRAFFIC[name]
+    reset_seed, rng = episode_seeds(seed, name, episode)
+    _restore_vehicle_class_defaults()
+    env.reset(seed=reset_seed)
+    ep = _Episode(env, traffic, rng, opts.substeps)
+    ep.populate()
+    for _ in range(round(opts.warmup / DT)):
+        ep.step()
+    frames = [ep.snapshot()]
+    for _ in range(opts.past + opts.future - 1):
+        ep.step()
+        frames.append(ep.snapshot())
+    ids, pos, head, valid, crashed = _tracks(frames)
+    targets = select_targets(pos, valid, crashed, opts.min_travel)
+    if targets.size == 0:
+        return None
+    polylines, lane_ids = sample_lanes(ep.road.network, opts.lane_spacing)
+    return Scene(
+        scene_id=f"sim-{name}-s{seed}-e{episode}",
+        positions=pos,
+        headings=head,
+        valid=valid,
+        agent_ids=ids,
+        agent_types=["vehicle"] * len(ids),
+        target_indices=targets,
+        current_index=opts.past - 1,
+        dt=DT,
+        map_polylines=polylines,
+        map_types=np.full(len(polylines), point_types.LANE_CENTERLINE, dtype=np.int64),
+        city=name,
+        meta={
+            "source": "highway-env",
+            "highway_env_version": getattr(highway_env, "__version__", "unknown"),
+            "env": traffic.env_id,
+            "seed": int(seed),
+            "episode": int(episode),
+            "reset_seed": reset_seed,
+            "simulation_hz": 10 * opts.substeps,
+            "warmup_s": opts.warmup,
+            "lane_ids": lane_ids,
+            "crashed": [ids[a] for a in np.flatnonzero(crashed.any(axis=1))],
+        },
+    )
+
+
+def _progress(total: int, enabled: bool) -> Any:
+    if enabled:
+        try:
+            from tqdm import tqdm
+
+            return tqdm(total=total, desc="sim scenes", unit="scene")
+        except ImportError:
+            pass
+    return None
+
+
+def _env_schedule(scenes: int, envs: Sequence[str]) -> Iterator[str]:
+    for i in range(scenes):
+        yield envs[i % len(envs)]
+
+
+def generate(
+    scenes: int,
+    seed: int = 0,
+    envs: Iterable[str] = ("intersection", "roundabout", "merge"),
+    past: int = 20,
+    future: int = 30,
+    *,
+    options: SimOptions | None = None,
+    progress: bool = True,
+    stats: dict[str, Any] | None = None,
+) -> list[Scene]:
+    """``scenes`` simulated scenes, round-robin over ``envs``.
+
+    Scene ``k`` of env ``name`` is the ``k``-th accepted episode of that env, so the scenes of one
+    env do not depend on the other envs in the list. Rejected episodes (no target) are counted in
+    ``stats["rejected"]``; ``stats`` also gets the wall time and per-env counts.
+    """
+    envs = tuple(envs)
+    for name in envs:
+        if name not in TRAFFIC:
+            raise ValueError(f"envs: expected names from {ENV_NAMES}, got {name!r}")
+    if not envs:
+        raise ValueError("envs: expected at least one env name, got none")
+    if scenes < 0:
+        raise ValueError(f"scenes: expected >= 0, got {scenes}")
+    opts = options or SimOptions()
+    opts = SimOptions(**{**opts.__dict__, "past": past, "future": future})
+    made: dict[str, Any] = {}
+    next_episode = dict.fromkeys(envs, 0)
+    rejected = dict.fromkeys(envs, 0)
+    accepted = dict.fromkeys(envs, 0)
+    max_rejects = 20 + scenes
+    out: list[Scene] = []
+    bar = _progress(scenes, progress)
+    t0 = time.perf_counter()
+    try:
+        for name in _env_schedule(scenes, envs):
+            if name not in made:
+                made[name] = make_env(name, opts.substeps)
+            while True:
+                ep = next_episode[name]
+                next_episode[name] += 1
+                scene = simulate_episode(made[name], name, seed, ep, opts)
+                if scene is not None:
+                    break
+                rejected[name] += 1
+                if rejected[name] > max_rejects:
+                    raise RuntimeError(
+                        f"{name}: {rejected[name]} episodes in a row had no target "
+                        f"(min_travel={opts.min_travel} m over {past + future} steps)"
+                    )
+            accepted[name] += 1
+            out.append(scene)
+            if bar is not None:
+                bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+        for env in made.values():
+            env.close()
+    if stats is not None:
+        stats.update(
+            seconds=time.perf_counter() - t0, accepted=accepted, rejected=rejected,
+            scenes=len(out),
+        )  # fmt: skip
+    return out
+
+
+def load_sim_dir(path: str | Path) -> tuple[list[Scene], Any]:
+    """Read a dataset written by ``trnet data sim`` (the :mod:`trnet.data.store` format)."""
+    from trnet.data.store import load_scenes_dir
+
+    return load_scenes_dir(path)

@@ -1,0 +1,349 @@
+"""Motion-forecasting metrics: minADE, minFDE, miss rate and brier-minFDE.
+
+Two conventions, each following its official evaluator (the exact definitions, and every choice
+made where the evaluators are silent, are in ``docs/metrics.md``):
+
+- ``"argoverse"`` (argoverse-api ``get_displacement_errors_and_miss_rate``; av2-api uses the same
+  definitions): keep the ``k`` most likely modes, renormalise their probabilities; the mode with
+  the smallest FDE gives minFDE, minADE (*its* ADE) and the brier term; a miss is minFDE > 2 m.
+- ``"nuscenes"`` (nuscenes-devkit ``MinADEK``, ``MinFDEK``, ``MissRateTopK``): minADE and minFDE
+  are minima over the ``k`` most likely modes taken independently; a miss is when every one of
+  them has a maximum pointwise error >= 2 m. brier-minFDE is computed the Argoverse way.
+
+Shapes: ``S`` samples (agents to evaluate), ``M`` modes, ``F`` future steps. Everything is computed
+in float64 on the CPU. Per-sample values are averaged with ``math.fsum``, so the streaming
+:class:`ForecastMetrics` gives exactly the numbers :func:`evaluate` gives on the concatenation.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence, Union
+
+import numpy as np
+import torch
+from torch import Tensor
+
+ArrayLike = Union[Tensor, np.ndarray]
+
+CONVENTIONS = ("argoverse", "nuscenes")
+METRIC_KEYS = ("minADE", "minFDE", "MR", "brier_minFDE")
+
+
+def _fail(name: str, expected: str, actual: object, hint: str = "") -> None:
+    msg = f"{name}: expected {expected}, got {actual}"
+    raise ValueError(msg + (f" ({hint})" if hint else ""))
+
+
+# --- input handling ----------------------------------------------------------------------------
+def _to_tensor(name: str, x: object) -> Tensor:
+    if isinstance(x, np.ndarray):
+        if x.dtype == object:
+            _fail(name, "a numeric array", "an object array")
+        return torch.as_tensor(np.ascontiguousarray(x))
+    if isinstance(x, Tensor):
+        return x.detach().cpu()
+    _fail(name, "a torch.Tensor or numpy.ndarray", type(x).__name__)
+    raise AssertionError  # unreachable
+
+
+def _as_float64(name: str, x: object) -> Tensor:
+    t = _to_tensor(name, x)
+    if t.dtype == torch.bool or t.is_complex():
+        _fail(name, "a real-valued (float or int) array", t.dtype)
+    return t.to(torch.float64)
+
+
+def _check_shape(name: str, t: Tensor, expected: Sequence[int | None],
+                 labels: Sequence[str]) -> None:
+    want = "[" + ",".join(lab if lab.isdigit() or e is None else f"{lab}={e}"
+                          for lab, e in zip(labels, expected)) + "]"
+    if t.dim() != len(expected) or any(e is not None and g != e
+                                       for g, e in zip(t.shape, expected)):
+        _fail(name, f"shape {want}", f"shape {list(t.shape)}")
+
+
+def _first_bad(name: str, bad: Tensor, what: str, hint: str = "") -> None:
+    if bool(bad.any()):
+        idx = tuple(int(i) for i in bad.nonzero()[0])
+        _fail(name, what, f"{int(bad.sum())} offending entries, first at index {idx}", hint)
+
+
+@dataclass(frozen=True)
+class _Inputs:
+    """Validated float64 inputs of the evaluated samples (those with at least one valid step)."""
+
+    trajectories: Tensor  # [S',M,F,2]
+    scores: Tensor  # [S',M]
+    future: Tensor  # [S',F,2], zero where not valid
+    mask: Tensor  # [S',F] bool
+    num_skipped: int
+
+
+def _prepare(trajectories: object, scores: object, future: object,
+             future_mask: object | None) -> _Inputs:
+    traj = _as_float64("trajectories", trajectories)
+    if traj.dim() != 4 or traj.shape[-1] != 2:
+        _fail("trajectories", "shape [S,M,F,2]", f"shape {list(traj.shape)}")
+    S, M, F, _ = traj.shape
+    if M < 1 or F < 1:
+        _fail("trajectories", "at least one mode and one future step", f"M={M}, F={F}")
+    sc = _as_float64("scores", scores)
+    _check_shape("scores", sc, [S, M], "SM")
+    fut = _as_float64("future", future)
+    _check_shape("future", fut, [S, F, 2], ("S", "F", "2"))
+    if future_mask is None:
+        mask = torch.ones(S, F, dtype=torch.bool)
+    else:
+        mask = _to_tensor("future_mask", future_mask)
+        if mask.dtype != torch.bool:
+            _fail("future_mask", "a bool array", mask.dtype)
+        _check_shape("future_mask", mask, [S, F], "SF")
+
+    keep = mask.any(dim=1)
+    num_skipped = int(S - keep.sum())
+    traj, sc, fut, mask = traj[keep], sc[keep], fut[keep], mask[keep]
+
+    _first_bad("future", ~torch.isfinite(fut) & mask[..., None], "finite values where valid")
+    _first_bad("trajectories", ~torch.isfinite(traj) & mask[:, None, :, None],
+               "finite values at valid future steps")
+    _first_bad("scores", ~torch.isfinite(sc), "finite values")
+    _first_bad("scores", sc < 0, "non-negative mode probabilities",
+               "pass probabilities (a softmax over the modes), not logits")
+    fut = torch.where(mask[..., None], fut, torch.zeros((), dtype=torch.float64))
+    return _Inputs(traj, sc, fut, mask, num_skipped)
+
+
+def _check_config(k: object, miss_threshold: object, convention: object) -> None:
+    if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+        _fail("k", "an integer >= 1", repr(k))
+    if (isinstance(miss_threshold, bool) or not isinstance(miss_threshold, (int, float, np.floating))
+            or not math.isfinite(miss_threshold) or miss_threshold < 0):
+        _fail("miss_threshold", "a finite number >= 0 (metres)", repr(miss_threshold))
+    if convention not in CONVENTIONS:
+        _fail("convention", f"one of {CONVENTIONS}", repr(convention))
+
+
+# --- per-mode errors ---------------------------------------------------------------------------
+def _ordered_sum(x: Tensor, dim: int) -> Tensor:
+    """Sum along ``dim`` strictly left to right, as the official evaluators' python ``sum`` does."""
+    acc = torch.zeros_like(x.select(dim, 0))
+    for i in range(x.shape[dim]):
+        acc = acc + x.select(dim, i)
+    return acc
+
+
+@dataclass(frozen=True)
+class _ModeErrors:
+    ade: Tensor  # [S,M] mean displacement over the valid steps
+    fde: Tensor  # [S,M] displacement at the last valid step
+    max_dist: Tensor  # [S,M] largest displacement over the valid steps
+    scores: Tensor  # [S,M]
+    num_skipped: int
+
+
+def _mode_errors(inp: _Inputs) -> _ModeErrors:
+    diff = inp.trajectories - inp.future[:, None]  # [S,M,F,2]
+    dx, dy = diff[..., 0], diff[..., 1]
+    # numpy's sqrt is correctly rounded; torch's vectorised CPU sqrt is not always (1 ulp off).
+    dist = torch.from_numpy(np.sqrt((dx * dx + dy * dy).numpy()))  # [S,M,F]
+    valid = inp.mask[:, None, :].expand_as(dist)
+    zero = torch.zeros((), dtype=torch.float64)
+    count = inp.mask.sum(dim=1).to(torch.float64)  # [S]
+    ade = _ordered_sum(torch.where(valid, dist, zero), dim=2) / count[:, None]
+    F = inp.mask.shape[1]
+    last = torch.where(inp.mask, torch.arange(F), -1).amax(dim=1)  # [S]
+    fde = dist.gather(2, last[:, None, None].expand(-1, dist.shape[1], 1)).squeeze(2)
+    max_dist = torch.where(valid, dist, torch.full((), -math.inf, dtype=torch.float64)).amax(2)
+    return _ModeErrors(ade, fde, max_dist, inp.scores, inp.num_skipped)
+
+
+# --- selection ---------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class PerSample:
+    """Per-sample values for the evaluated samples (``S'`` = those with a valid future step).
+
+    Attributes:
+        min_ade: ``[S']`` float64.
+        min_fde: ``[S']`` float64.
+        miss: ``[S']`` bool.
+        brier_fde: ``[S']`` float64, minFDE + (1 - p)^2 with p the FDE-best mode's renormalised
+            probability among the top k.
+        best_mode: ``[S']`` long, index (into the input's M modes) of the FDE-best top-k mode.
+        num_skipped: samples dropped because their future had no valid step.
+    """
+
+    min_ade: Tensor
+    min_fde: Tensor
+    miss: Tensor
+    brier_fde: Tensor
+    best_mode: Tensor
+    num_skipped: int
+
+
+def _score_order(scores: Tensor, convention: str) -> Tensor:
+    """``[S,M]`` mode indices by descending score; the conventions differ only on exact ties.
+
+    argoverse-api sorts the negated scores with a stable sort (``np.argsort(-p, kind="stable")``):
+    tied modes keep their input order. The nuScenes devkit flips an ascending ``np.argsort``
+    (``np.flip(p.argsort())``); numpy's default sort is stable on rows of up to 16 modes (its
+    insertion-sort path, on CPUs without AVX-512), so tied modes come in reverse input order.
+    """
+    if convention == "argoverse":
+        return torch.sort(-scores, dim=1, stable=True).indices
+    return torch.sort(scores, dim=1, stable=True).indices.flip(1)
+
+
+def _select(err: _ModeErrors, k: int, miss_threshold: float, convention: str) -> PerSample:
+    S, M = err.scores.shape
+    kk = min(k, M)
+    order = _score_order(err.scores, convention)[:, :kk]  # [S,kk]
+    prob = err.scores.gather(1, order)
+    total = _ordered_sum(prob, dim=1)
+    if bool((total <= 0).any()):
+        i = int((total <= 0).nonzero()[0])
+        _fail("scores", f"a positive sum over the top {kk} modes of every sample",
+              f"zero for evaluated sample {i}")
+    prob = prob / total[:, None]
+    fde = err.fde.gather(1, order)
+    ade = err.ade.gather(1, order)
+    best = fde.argmin(dim=1, keepdim=True)  # first minimum in score order
+    min_fde = fde.gather(1, best).squeeze(1)
+    p_best = prob.gather(1, best).squeeze(1)
+    one_minus = 1.0 - p_best
+    brier = min_fde + one_minus * one_minus
+    if convention == "argoverse":
+        min_ade = ade.gather(1, best).squeeze(1)
+        miss = min_fde > miss_threshold
+    else:
+        min_ade = ade.amin(dim=1)
+        miss = (err.max_dist.gather(1, order) >= miss_threshold).all(dim=1)
+    best_mode = order.gather(1, best).squeeze(1)
+    return PerSample(min_ade, min_fde, miss, brier, best_mode, err.num_skipped)
+
+
+def per_sample(
+    trajectories: ArrayLike,
+    scores: ArrayLike,
+    future: ArrayLike,
+    future_mask: ArrayLike | None = None,
+    k: int = 6,
+    miss_threshold: float = 2.0,
+    convention: str = "argoverse",
+) -> PerSample:
+    """Per-sample metric values; arguments as in :func:`evaluate`."""
+    _check_config(k, miss_threshold, convention)
+    err = _mode_errors(_prepare(trajectories, scores, future, future_mask))
+    return _select(err, int(k), float(miss_threshold), convention)
+
+
+# --- reduction ---------------------------------------------------------------------------------
+def _mean(x: Tensor) -> float:
+    return math.fsum(x.tolist()) / x.numel() if x.numel() else math.nan
+
+
+def _reduce(parts: Sequence[PerSample]) -> dict:
+    def cat(name: str) -> Tensor:
+        return torch.cat([getattr(p, name) for p in parts]) if parts else torch.zeros(0)
+
+    miss = cat("miss")
+    n = int(miss.numel())
+    return {
+        "minADE": _mean(cat("min_ade")),
+        "minFDE": _mean(cat("min_fde")),
+        "MR": int(miss.sum()) / n if n else math.nan,
+        "brier_minFDE": _mean(cat("brier_fde")),
+        "num_samples": n,
+        "num_skipped": sum(p.num_skipped for p in parts),
+    }
+
+
+def evaluate(
+    trajectories: ArrayLike,
+    scores: ArrayLike,
+    future: ArrayLike,
+    future_mask: ArrayLike | None = None,
+    k: int = 6,
+    miss_threshold: float = 2.0,
+    convention: str = "argoverse",
+) -> dict:
+    """minADE, minFDE, miss rate and brier-minFDE over ``S`` samples.
+
+    Args:
+        trajectories: ``[S,M,F,2]`` predicted positions (torch tensor or numpy array).
+        scores: ``[S,M]`` non-negative mode probabilities (renormalised over the top ``k``).
+        future: ``[S,F,2]`` ground-truth positions, in the same frame.
+        future_mask: optional ``[S,F]`` bool, valid ground-truth steps. ADE averages over the
+            valid steps, FDE uses the last valid step; samples with no valid step are skipped and
+            counted in ``num_skipped``. With a full mask the official definitions hold exactly.
+        k: number of most likely modes to keep (all ``M`` if ``k > M``).
+        miss_threshold: metres.
+        convention: ``"argoverse"`` or ``"nuscenes"`` (see the module docstring).
+
+    Returns:
+        ``{"minADE", "minFDE", "MR", "brier_minFDE"}``: python floats averaged over the
+        evaluated samples (NaN if there are none), ``"num_samples"``: the number of evaluated
+        samples and ``"num_skipped"``: the number of skipped ones.
+    """
+    return _reduce([per_sample(trajectories, scores, future, future_mask, k, miss_threshold,
+                               convention)])
+
+
+def evaluate_many(
+    trajectories: ArrayLike,
+    scores: ArrayLike,
+    future: ArrayLike,
+    future_mask: ArrayLike | None = None,
+    ks: Sequence[int] = (1, 6),
+    miss_threshold: float = 2.0,
+    convention: str = "argoverse",
+) -> dict:
+    """:func:`evaluate` for several ``k`` at once: ``{"k=1": {...}, "k=6": {...}}``."""
+    ks = list(ks)
+    if not ks or len(set(ks)) != len(ks):
+        _fail("ks", "a non-empty sequence of distinct integers", repr(ks))
+    for k in ks:
+        _check_config(k, miss_threshold, convention)
+    err = _mode_errors(_prepare(trajectories, scores, future, future_mask))
+    return {f"k={k}": _reduce([_select(err, int(k), float(miss_threshold), convention)])
+            for k in ks}
+
+
+class ForecastMetrics:
+    """Streaming version of :func:`evaluate`.
+
+    ``compute()`` after several ``update`` calls returns exactly what :func:`evaluate` returns
+    on the concatenated inputs (per-sample values are kept, 4 numbers a sample, and averaged with
+    ``math.fsum``, so the result does not depend on how the samples were split into batches).
+    """
+
+    def __init__(self, k: int = 6, miss_threshold: float = 2.0,
+                 convention: str = "argoverse") -> None:
+        _check_config(k, miss_threshold, convention)
+        self.k = int(k)
+        self.miss_threshold = float(miss_threshold)
+        self.convention = convention
+        self._parts: list[PerSample] = []
+
+    def update(self, trajectories: ArrayLike, scores: ArrayLike, future: ArrayLike,
+               future_mask: ArrayLike | None = None) -> None:
+        """Add a batch; arguments as in :func:`evaluate` (shapes ``[S,M,F,2]``, ``[S,M]``,
+        ``[S,F,2]``, ``[S,F]``; ``M`` and ``F`` may change between batches)."""
+        self._parts.append(per_sample(trajectories, scores, future, future_mask, self.k,
+                                      self.miss_threshold, self.convention))
+
+    def compute(self) -> dict:
+        """The metrics over every sample seen since the last :meth:`reset`."""
+        return _reduce(self._parts)
+
+    def reset(self) -> None:
+        self._parts = []
+
+    @property
+    def num_samples(self) -> int:
+        return sum(int(p.miss.numel()) for p in self._parts)
+
+    def __repr__(self) -> str:
+        return (f"ForecastMetrics(k={self.k}, miss_threshold={self.miss_threshold}, "
+                f"convention={self.convention!r}, num_samples={self.num_samples})")

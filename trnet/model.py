@@ -1,0 +1,360 @@
+"""TRNet: the trajectory refinement network of R-Pred (Sec. 4.2).
+
+Data flow for the ``T`` target agents of a batch (each in its own frame: origin at its current
+position, +x along its heading)::
+
+    features [T,M,D] --proj--> x [T,M,d]  (+ embedding of the proposal in the target's frame)
+    TQSA:  x attends to the map points in each proposal's tube     -> t [T,M,d]
+    PIA:   x attends to neighbours' proposals grouped with it       -> p [T,M,d]
+    head:  j = [t, p] -> per-mode Laplace (loc, scale) [T,M,F,2]x2, and logits over M from
+           the concatenation of all M joint features
+
+Non-target agents pass through unchanged (their proposals are copied into :class:`Refined`).
+Because every target works in its own frame and the masks depend only on distances, refinement is
+equivariant to rotating and translating the whole scene.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+import torch.nn.functional as Fn
+from einops import rearrange
+from torch import Tensor, nn
+
+from trnet.config import TRNetConfig
+from trnet.ops import _tube_mask_grouped, edge_attention, group_mask_targets
+from trnet.types import Proposals, Refined, SceneContext
+
+
+# --------------------------------------------------------------------------------------------
+# Frames
+# --------------------------------------------------------------------------------------------
+def rotation(headings: Tensor) -> Tensor:
+    """``[...]`` radians -> ``[...,2,2]`` matrix whose columns are the agent's axes (forward,
+    left). ``local = (p - origin) @ R`` and ``p = local @ R.mT + origin``."""
+    c, s = headings.cos(), headings.sin()
+    return torch.stack([torch.stack([c, -s], -1), torch.stack([s, c], -1)], -2)
+
+
+def to_local(p: Tensor, origin: Tensor, rot: Tensor) -> Tensor:
+    """``p [T,...,2]`` scene frame -> target frame, with ``origin [T,2]``, ``rot [T,2,2]``."""
+    extra = p.dim() - 2
+    o = origin.reshape(origin.shape[0], *([1] * extra), 2)
+    return torch.einsum("t...i,tij->t...j", p - o, rot)
+
+
+def to_scene(p: Tensor, origin: Tensor, rot: Tensor) -> Tensor:
+    extra = p.dim() - 2
+    o = origin.reshape(origin.shape[0], *([1] * extra), 2)
+    return torch.einsum("t...j,tij->t...i", p, rot) + o
+
+
+# --------------------------------------------------------------------------------------------
+# Building blocks
+# --------------------------------------------------------------------------------------------
+def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(d_in, d_hidden), nn.LayerNorm(d_hidden), nn.ReLU(inplace=True),
+                         nn.Linear(d_hidden, d_out))
+
+
+class GatedCrossAttention(nn.Module):
+    """Cross-attention from queries to an edge list of keys, with HiVT's gate (Eq. 1-7).
+
+    ``lambda = sigmoid(f W_input + A W_hidden)``, ``t = lambda * f W_gate + (1 - lambda) * A``,
+    then an output projection with dropout and a residual, and a pre-norm FFN with residual.
+    """
+
+    def __init__(self, d: int, heads: int, dropout: float) -> None:
+        super().__init__()
+        self.heads = heads
+        self.norm_q = nn.LayerNorm(d)
+        self.lin_q = nn.Linear(d, d)
+        self.lin_input = nn.Linear(d, d)
+        self.lin_hidden = nn.Linear(d, d)
+        self.lin_gate = nn.Linear(d, d)
+        self.out_proj = nn.Linear(d, d)
+        self.norm_ff = nn.LayerNorm(d)
+        self.ff = nn.Sequential(nn.Linear(d, 4 * d), nn.ReLU(inplace=True), nn.Dropout(dropout),
+                                nn.Linear(4 * d, d))
+        self.drop1 = nn.Dropout(dropout)
+        self.drop2 = nn.Dropout(dropout)
+
+    def forward(self, x: Tensor, k: Tensor, v: Tensor, query_index: Tensor) -> Tensor:
+        """``x [Q,d]`` queries; ``k, v [E,d]`` per edge; ``query_index [E]`` -> ``[Q,d]``."""
+        h = self.heads
+        f = self.norm_q(x)
+        q = rearrange(self.lin_q(f)[query_index], "e (h c) -> e h c", h=h)
+        attn, _ = edge_attention(q, rearrange(k, "e (h c) -> e h c", h=h),
+                                 rearrange(v, "e (h c) -> e h c", h=h), query_index, x.shape[0])
+        attn = rearrange(attn, "q h c -> q (h c)")
+        gate = torch.sigmoid(self.lin_input(f) + self.lin_hidden(attn))
+        upd = gate * self.lin_gate(f) + (1 - gate) * attn
+        x = x + self.drop1(self.out_proj(upd))
+        return x + self.drop2(self.ff(self.norm_ff(x)))
+
+
+class TubeQuerySceneAttention(nn.Module):
+    """TQSA: each proposal attends to the map points inside its tube."""
+
+    def __init__(self, cfg: TRNetConfig) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.point_proj = nn.Linear(2, d)  # psi_l = linear_proj(xi_l), in the target's frame
+        self.type_embed = nn.Embedding(cfg.num_point_types, d)
+        self.norm_kv = nn.LayerNorm(d)
+        self.lin_k = nn.Linear(d, d)
+        self.lin_v = nn.Linear(d, d)
+        self.edge_features = cfg.tube_edge_features
+        if self.edge_features:  # offset of the point from the query's nearest waypoint
+            self.edge_k = nn.Linear(3, d, bias=False)
+            self.edge_v = nn.Linear(3, d, bias=False)
+        self.attn = GatedCrossAttention(d, cfg.num_heads, cfg.dropout)
+
+    def forward(self, x: Tensor, pair_pos: Tensor, pair_type: Tensor, edge_pair: Tensor,
+                edge_query: Tensor, edge_offset: Tensor | None) -> Tensor:
+        """``x [Q,d]``; ``pair_pos [P,2]``/``pair_type [P]`` the (target, point) pairs in any tube
+        of their target, in its frame; ``edge_pair``/``edge_query [E]``; ``edge_offset [E,3]``."""
+        psi = self.norm_kv(self.point_proj(pair_pos) + self.type_embed(pair_type))
+        k, v = self.lin_k(psi)[edge_pair], self.lin_v(psi)[edge_pair]
+        if self.edge_features and edge_offset is not None:
+            k = k + self.edge_k(edge_offset)
+            v = v + self.edge_v(edge_offset)
+        return self.attn(x, k, v, edge_query)
+
+
+class ProposalInteractionAttention(nn.Module):
+    """PIA: each proposal attends to the neighbours' proposals grouped with it."""
+
+    def __init__(self, cfg: TRNetConfig) -> None:
+        super().__init__()
+        d = cfg.d_model
+        self.relative = cfg.relative_neighbours
+        if self.relative:  # neighbour's waypoints and heading in the target's frame
+            self.rel_embed = mlp(2 * cfg.neighbour_samples + 2, d, d)
+        self.norm_kv = nn.LayerNorm(d)
+        self.lin_k = nn.Linear(d, d)
+        self.lin_v = nn.Linear(d, d)
+        self.attn = GatedCrossAttention(d, cfg.num_heads, cfg.dropout)
+
+    def forward(self, x: Tensor, key_feat: Tensor, edge_query: Tensor,
+                edge_rel: Tensor | None) -> Tensor:
+        """``x [Q,d]``; ``key_feat [E,d]`` projected neighbour features; ``edge_rel [E,2S+2]``."""
+        kv = key_feat
+        if self.relative and edge_rel is not None:
+            kv = kv + self.rel_embed(edge_rel)
+        kv = self.norm_kv(kv)
+        return self.attn(x, self.lin_k(kv), self.lin_v(kv), edge_query)
+
+
+# --------------------------------------------------------------------------------------------
+# TRNet
+# --------------------------------------------------------------------------------------------
+class TRNet(nn.Module):
+    """The refinement head. ``forward(proposals, scene) -> Refined``; see the module docstring."""
+
+    def __init__(self, config: TRNetConfig) -> None:
+        super().__init__()
+        if not isinstance(config, TRNetConfig):
+            raise TypeError(f"TRNet(config): expected a TRNetConfig, got {type(config).__name__}")
+        self.config = cfg = config
+        d, M, F = cfg.d_model, cfg.num_modes, cfg.horizon
+        self.feature_proj = nn.Sequential(nn.Linear(cfg.feature_dim, d), nn.LayerNorm(d))
+        if cfg.encode_proposal:
+            self.proposal_embed = mlp(2 * F, d, d)
+        if cfg.use_tqsa:
+            self.tqsa = TubeQuerySceneAttention(cfg)
+        if cfg.use_pia:
+            self.key_proj = nn.Sequential(nn.Linear(cfg.feature_dim, d), nn.LayerNorm(d))
+            self.pia = ProposalInteractionAttention(cfg)
+        self.reg_head = mlp(2 * d, 2 * d, 4 * F)  # per mode: loc (2) + scale (2) per step
+        self.cls_head = mlp(2 * d * M, 2 * d, M)  # over the concatenation of all M modes
+
+    # --- public ------------------------------------------------------------------------------
+    def forward(self, proposals: Proposals, scene: SceneContext | None = None) -> Refined:
+        cfg = self.config
+        proposals.validate()
+        self._check_sizes(proposals)
+        B, N, M, F, _ = proposals.trajectories.shape
+        if scene is None:
+            scene = SceneContext.empty(B, proposals.trajectories.device)
+        scene.validate(B, cfg.num_point_types)
+
+        am = proposals.agent_mask
+        assert am is not None and proposals.target_mask is not None
+        # Zero every padded entry so that padding can never leak into a valid output.
+        traj = torch.where(am[..., None, None, None], proposals.trajectories, 0.0)
+        scores = torch.where(am[..., None], proposals.scores, 1.0 / M)
+        feats = torch.where(am[..., None, None], proposals.features, 0.0)
+        origins = torch.where(am[..., None], proposals.origins, 0.0)
+        headings = torch.where(am, proposals.headings, 0.0)
+
+        b_idx, n_idx = proposals.target_mask.nonzero(as_tuple=True)  # [T]
+        o, rot = origins[b_idx, n_idx], rotation(headings[b_idx, n_idx])  # [T,2], [T,2,2]
+        own = traj[b_idx, n_idx]  # [T,M,F,2] scene frame
+        own_local = to_local(own, o, rot)  # [T,M,F,2]
+
+        x = self.feature_proj(feats[b_idx, n_idx])  # [T,M,d]
+        if cfg.encode_proposal:
+            x = x + self.proposal_embed(rearrange(own_local, "t m f c -> t m (f c)"))
+        xq = rearrange(x, "t m d -> (t m) d")
+
+        t_feat = xq
+        if cfg.use_tqsa:
+            t_feat = self.tqsa(xq, *self._tube_edges(own, own_local, o, rot, b_idx, scene))
+        p_feat = xq
+        if cfg.use_pia:
+            p_feat = self._pia(xq, traj, scores, feats, headings, am, b_idx, n_idx, o, rot)
+
+        joint = rearrange(torch.cat([t_feat, p_feat], -1), "(t m) d -> t m d", m=M)
+        reg = rearrange(self.reg_head(joint), "t m (f c) -> t m f c", c=4)
+        loc = reg[..., :2] + (own_local if cfg.predict_residual else 0.0)
+        scale = Fn.elu(reg[..., 2:], alpha=1.0) + 1.0 + cfg.min_scale
+        logits_t = self.cls_head(rearrange(joint, "t m d -> t (m d)"))  # [T,M]
+
+        # Scatter the targets back into [B,N,...]; non-targets keep their proposals.
+        out_traj = traj.clone()
+        out_traj[b_idx, n_idx] = to_scene(loc, o, rot)
+        out_scale = torch.ones_like(traj)
+        out_scale[b_idx, n_idx] = scale
+        logits = scores.clamp_min(1e-12).log()
+        logits[b_idx, n_idx] = logits_t
+        out_scores = scores.clone()
+        out_scores[b_idx, n_idx] = logits_t.softmax(-1)
+        return Refined(out_traj, out_scale, logits, out_scores, proposals)
+
+    def loss(self, refined: Refined, future: Tensor, future_mask: Tensor | None = None
+             ) -> dict[str, Tensor]:
+        """Winner-takes-all Laplace NLL plus cross-entropy toward the winning mode.
+
+        Args:
+            refined: this model's output.
+            future: ``[B,N,F,2]`` ground truth in the scene frame.
+            future_mask: ``[B,N,F]`` bool, valid steps (default all).
+
+        Returns ``{"total", "reg", "cls"}``. The winner ``m*`` minimises the ADE over valid steps;
+        ``reg`` is the NLL of ``m*`` (summed over x/y, averaged over valid steps, then over
+        targets), computed in each target's frame where the Laplace scales live. Only target
+        agents with at least one valid future step count.
+        """
+        p = refined.proposals
+        B, N, M, F, _ = refined.trajectories.shape
+        if future.shape != (B, N, F, 2):
+            raise ValueError(f"TRNet.loss(future): expected shape {[B, N, F, 2]}, got "
+                             f"{list(future.shape)}")
+        if future_mask is None:
+            future_mask = torch.ones(B, N, F, dtype=torch.bool, device=future.device)
+        elif future_mask.shape != (B, N, F):
+            raise ValueError(f"TRNet.loss(future_mask): expected shape {[B, N, F]}, got "
+                             f"{list(future_mask.shape)}")
+        assert p.target_mask is not None
+        use = p.target_mask & future_mask.bool().any(-1)
+        b, n = use.nonzero(as_tuple=True)
+        if b.numel() == 0:
+            zero = refined.trajectories.sum() * 0.0 + refined.logits.sum() * 0.0
+            return {"total": zero, "reg": zero, "cls": zero}
+        rot = rotation(torch.where(p.agent_mask, p.headings, 0.0)[b, n])
+        o = p.origins[b, n]
+        mask = future_mask[b, n].to(refined.trajectories.dtype)  # [T,F]
+        gt = to_local(torch.where(future_mask[b, n, :, None], future[b, n], 0.0), o, rot)
+        loc = to_local(refined.trajectories[b, n], o, rot)  # [T,M,F,2]
+        scale = refined.scales[b, n]
+        steps = mask.sum(-1).clamp_min(1)
+        ade = ((loc - gt[:, None]).norm(dim=-1) * mask[:, None]).sum(-1) / steps[:, None]
+        best = ade.argmin(-1)  # [T]
+        ar = torch.arange(b.numel(), device=b.device)
+        lb, sb = loc[ar, best], scale[ar, best]  # [T,F,2]
+        nll = (torch.log(2 * sb) + (gt - lb).abs() / sb).sum(-1)  # [T,F]
+        reg = ((nll * mask).sum(-1) / steps).mean()
+        cls = Fn.cross_entropy(refined.logits[b, n], best)
+        return {"total": reg + cls, "reg": reg, "cls": cls}
+
+    # --- construction helpers ---------------------------------------------------------------
+    @classmethod
+    def wrap(cls, predictor: nn.Module, adapter=None, config: TRNetConfig | None = None,
+             freeze: bool = True, example_batch=None):  # type: ignore[no-untyped-def]
+        """Wrap a first stage into a :class:`~trnet.TwoStage` (see :mod:`trnet.twostage`)."""
+        from trnet.twostage import TwoStage
+
+        return TwoStage.build(predictor, adapter=adapter, config=config, freeze=freeze,
+                              example_batch=example_batch)
+
+    def save_pretrained(self, directory: str | Path) -> Path:
+        """Write ``trnet.safetensors`` and ``trnet_config.json`` (atomically) into ``directory``."""
+        from trnet.checkpoint import save_head
+
+        return save_head(self, directory)
+
+    @classmethod
+    def from_pretrained(cls, directory: str | Path, map_location: str = "cpu") -> "TRNet":
+        """Load a head written by :meth:`save_pretrained`, strictly."""
+        from trnet.checkpoint import load_head
+
+        return load_head(directory, map_location=map_location)
+
+    # --- internals ---------------------------------------------------------------------------
+    def _check_sizes(self, p: Proposals) -> None:
+        cfg = self.config
+        for name, got, want in (("features.shape[-1] (D)", p.feature_dim, cfg.feature_dim),
+                                ("trajectories.shape[2] (M)", p.num_modes, cfg.num_modes),
+                                ("trajectories.shape[3] (F)", p.horizon, cfg.horizon)):
+            if got != want:
+                raise ValueError(f"Proposals.{name}: expected {want} (from TRNetConfig), got {got}")
+
+    def _tube_edges(self, own: Tensor, own_local: Tensor, o: Tensor, rot: Tensor, b_idx: Tensor,
+                    scene: SceneContext):
+        """Edges (proposal -> map point in its tube) for the ``T`` targets.
+
+        Returns ``pair_pos [P,2]``, ``pair_type [P]``, ``edge_pair [E]``, ``edge_query [E]`` and
+        ``edge_offset [E,3]`` (point minus nearest waypoint, in the target's frame, and its norm).
+        """
+        cfg = self.config
+        T, M, F, _ = own.shape
+        pts, pmask = scene.points[b_idx], scene.point_mask[b_idx]  # [T,L,2], [T,L]
+        inside = _tube_mask_grouped(own.detach(), pts, pmask, cfg.tube_radius, 5)  # [T,M,L]
+        pair_t, pair_l = inside.any(1).nonzero(as_tuple=True)  # [P]
+        pair_id = torch.full(inside.shape[::2], -1, dtype=torch.long, device=own.device)
+        pair_id[pair_t, pair_l] = torch.arange(pair_t.numel(), device=own.device)
+        pair_pos = to_local(pts[pair_t, pair_l], o[pair_t], rot[pair_t])
+        pair_type = scene.point_types[b_idx[pair_t], pair_l].long()
+        e_t, e_m, e_l = inside.nonzero(as_tuple=True)  # [E]
+        edge_pair = pair_id[e_t, e_l]
+        edge_query = e_t * M + e_m
+        offset = None
+        if cfg.tube_edge_features:
+            rel = pair_pos[edge_pair][:, None] - own_local[e_t, e_m]  # [E,F,2]
+            dist = rel.norm(dim=-1)
+            nearest = dist.argmin(-1)
+            ar = torch.arange(nearest.numel(), device=own.device)
+            offset = torch.cat([rel[ar, nearest], dist[ar, nearest, None]], -1)
+            offset = offset / max(cfg.tube_radius, 1.0)
+        return pair_pos, pair_type, edge_pair, edge_query, offset
+
+    def _pia(self, xq: Tensor, traj: Tensor, scores: Tensor, feats: Tensor, headings: Tensor,
+             am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor, rot: Tensor) -> Tensor:
+        """Edges (proposal -> grouped neighbour proposal), then PIA."""
+        cfg = self.config
+        B, N, M, F, _ = traj.shape
+        group = group_mask_targets(traj.detach(), scores.detach(), b_idx, n_idx,
+                                   cfg.group_distance, cfg.group_min_score, am)  # [T,M,N,M]
+        e_t, e_m, e_j, e_mp = group.nonzero(as_tuple=True)  # [E]
+        eb = b_idx[e_t]
+        key_feat = self.key_proj(feats[eb, e_j, e_mp])  # [E,d]
+        rel = None
+        if cfg.relative_neighbours:
+            S = cfg.neighbour_samples
+            steps = torch.linspace(F - 1, 0, S, device=traj.device).round().long().flip(0)
+            nb = traj[eb, e_j, e_mp][:, steps]  # [E,S,2]
+            nb_local = to_local(nb, o[e_t], rot[e_t]) / max(cfg.group_distance, 1.0)
+            dh = headings[eb, e_j] - headings[b_idx[e_t], n_idx[e_t]]
+            rel = torch.cat([rearrange(nb_local, "e s c -> e (s c)"), dh.cos()[:, None],
+                             dh.sin()[:, None]], -1)
+        return self.pia(xq, key_feat, e_t * M + e_m, rel)
+
+
+def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:
+    return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
+
+
+__all__ = ["TRNet", "TRNetConfig", "rotation", "to_local", "to_scene", "num_parameters"]

@@ -1,0 +1,287 @@
+"""Tube and group masks (Algorithms 1 and 2 of R-Pred) and sparse masked attention.
+
+Both masks are exact, and both avoid materialising a ``[..., M, F, L]`` float tensor at once:
+
+* :func:`tube_mask` bounds each window of ``w`` consecutive waypoints by a disk (centre ``c``,
+  radius ``r``). For a point ``p`` the triangle inequality gives, for every waypoint in the window,
+  ``|p-c| - r <= |p-y_f| <= |p-c| + r``. So a point is surely inside the tube when some window has
+  ``|p-c| < tau - r``, surely outside when every window has ``|p-c| >= tau + r``, and only the
+  thin band in between is checked waypoint by waypoint. The coarse pass is chunked over ``L``.
+* :func:`group_mask` works chunk by chunk over the query agents.
+
+:func:`edge_softmax` and :func:`edge_attention` run attention over an explicit edge list (query
+index, key index), so that every query attends to exactly the keys in its tube or group and never
+to padding. An empty group gives a zero attention value, never a NaN.
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import Tensor
+
+# Float budget (elements) of one chunk of the coarse pass.
+CHUNK_ELEMENTS = 1 << 23
+
+
+def _check_nonneg(name: str, value: float) -> None:
+    if not math.isfinite(float(value)) or value < 0:
+        raise ValueError(f"{name}: expected a finite value >= 0, got {value}")
+
+
+# --------------------------------------------------------------------------------------------
+# Algorithm 1: tubular region pooling
+# --------------------------------------------------------------------------------------------
+def tube_mask(trajectories: Tensor, points: Tensor, radius: float,
+              point_mask: Tensor | None = None, window: int = 5) -> Tensor:
+    """Which map points lie in each proposal's tube (Algorithm 1 as a mask).
+
+    Args:
+        trajectories: ``[..., M, F, 2]`` proposal waypoints.
+        points: ``[..., L, 2]`` map points; its leading dims broadcast against the trajectories'
+            (for example ``[B,1,L,2]`` against ``[B,N,M,F,2]``).
+        radius: the tube radius ``tau`` (>= 0).
+        point_mask: ``[..., L]`` bool, valid points (default all valid).
+        window: waypoints per coarse bounding disk (a speed knob; the result does not depend on it).
+
+    Returns:
+        ``[..., M, L]`` bool: True iff ``min_f ||trajectories[..., m, f] - points[..., l]|| <
+        radius`` and the point is valid.
+    """
+    _check_nonneg("tube_mask(radius)", radius)
+    if trajectories.dim() < 3 or trajectories.shape[-1] != 2:
+        raise ValueError(f"tube_mask(trajectories): expected shape [..., M, F, 2], got "
+                         f"{list(trajectories.shape)}")
+    if points.dim() < 2 or points.shape[-1] != 2:
+        raise ValueError(f"tube_mask(points): expected shape [..., L, 2], got {list(points.shape)}")
+    M, F = trajectories.shape[-3:-1]
+    L = points.shape[-2]
+    if point_mask is None:
+        point_mask = torch.ones(points.shape[:-1], dtype=torch.bool, device=points.device)
+    elif point_mask.shape != points.shape[:-1]:
+        raise ValueError(f"tube_mask(point_mask): expected shape {list(points.shape[:-1])}, got "
+                         f"{list(point_mask.shape)}")
+    t_lead, p_lead = trajectories.shape[:-3], points.shape[:-2]
+    lead = torch.broadcast_shapes(t_lead, p_lead)
+    nd = len(lead)
+    t_lead = (1,) * (nd - len(t_lead)) + tuple(t_lead)
+    p_lead = (1,) * (nd - len(p_lead)) + tuple(p_lead)
+    # Dims where the points are shared (size 1) move to the trajectory axis of a group.
+    shared = [i for i in range(nd) if p_lead[i] == 1 and lead[i] > 1]
+    own = [i for i in range(nd) if i not in shared]
+    traj = trajectories.reshape(*t_lead, M, F, 2).expand(*lead, M, F, 2)
+    traj = traj.permute(*own, *shared, nd, nd + 1, nd + 2)
+    own_shape = [lead[i] for i in own]
+    shared_shape = [lead[i] for i in shared]
+    G = math.prod(own_shape)
+    S = math.prod(shared_shape)
+    traj = traj.reshape(G, S * M, F, 2)
+    own_p = [lead[i] if p_lead[i] > 1 else 1 for i in own]
+    pts = points.reshape(*p_lead, L, 2)
+    pm = point_mask.reshape(*p_lead, L)
+    for i in reversed(shared):
+        pts, pm = pts.squeeze(i), pm.squeeze(i)
+    pts = pts.reshape(*own_p, L, 2).expand(*own_shape, L, 2).reshape(G, L, 2)
+    pm = pm.reshape(*own_p, L).expand(*own_shape, L).reshape(G, L)
+    out = _tube_mask_grouped(traj, pts, pm, float(radius), window)  # [G, S*M, L]
+    out = out.reshape(*own_shape, *shared_shape, M, L)
+    inverse = [0] * nd
+    for pos, i in enumerate(own + shared):
+        inverse[i] = pos
+    return out.permute(*inverse, nd, nd + 1)
+
+
+def _tube_mask_grouped(traj: Tensor, pts: Tensor, pmask: Tensor, radius: float,
+                       window: int) -> Tensor:
+    """``traj [G,T,F,2]``, ``pts [G,L,2]``, ``pmask [G,L]`` -> ``[G,T,L]`` bool."""
+    G, T, F, _ = traj.shape
+    L = pts.shape[1]
+    out = torch.zeros(G, T, L, dtype=torch.bool, device=traj.device)
+    if G * T * L == 0 or radius == 0:
+        return out
+    work = torch.promote_types(traj.dtype, torch.float32)
+    # Centre every group on its points' mean so that float error stays small.
+    centre = pts.to(work).mean(1, keepdim=True)
+    traj = traj.to(work) - centre.unsqueeze(1)
+    pts = pts.to(work) - centre
+    w = max(1, min(window, F))
+    W = -(-F // w)
+    pad = W * w - F
+    if pad:  # repeat the last waypoint: the minimum over F does not change
+        traj_p = torch.cat([traj, traj[:, :, -1:].expand(G, T, pad, 2)], 2)
+    else:
+        traj_p = traj
+    win = traj_p.reshape(G, T, W, w, 2)
+    centres = win.mean(3)  # [G,T,W,2]
+    rad = (win - centres.unsqueeze(3)).norm(dim=-1).amax(3)  # [G,T,W]
+    # Float slack for the matmul-based cdist (only widens the exact-check band).
+    scale = float(traj.abs().amax()) + float(pts.abs().amax()) + radius
+    eps = 16 * torch.finfo(work).eps * scale * scale / max(radius, 1e-6) + 1e-6
+    lo = (radius - rad - eps).reshape(G, T * W, 1)
+    hi = (radius + rad + eps).reshape(G, T * W, 1)
+    chunk = max(1, CHUNK_ELEMENTS // max(1, G * T * W))
+    c_flat = centres.reshape(G, T * W, 2)
+    r2 = radius * radius
+    for start in range(0, L, chunk):
+        stop = min(L, start + chunk)
+        d = torch.cdist(c_flat, pts[:, start:stop])  # [G, T*W, Lc]
+        inside = (d < lo).reshape(G, T, W, -1).any(2)
+        maybe = (d < hi).reshape(G, T, W, -1).any(2) & ~inside
+        inside &= pmask[:, None, start:stop]
+        maybe &= pmask[:, None, start:stop]
+        g, t, l = maybe.nonzero(as_tuple=True)
+        if g.numel():
+            hit = torch.zeros(g.numel(), dtype=torch.bool, device=traj.device)
+            step = max(1, CHUNK_ELEMENTS // max(1, F))
+            for k in range(0, g.numel(), step):
+                sl = slice(k, k + step)
+                diff = traj[g[sl], t[sl]] - pts[g[sl], start + l[sl]].unsqueeze(1)  # [K,F,2]
+                hit[sl] = (diff.square().sum(-1).amin(1) < r2)
+            inside[g[hit], t[hit], l[hit]] = True
+        out[:, :, start:stop] = inside
+    return out
+
+
+def tube_mask_reference(trajectories: Tensor, points: Tensor, radius: float,
+                        point_mask: Tensor | None = None) -> Tensor:
+    """Algorithm 1 literally: a loop over proposals and waypoints, the set of points within
+    ``radius`` of any waypoint. ``trajectories [B,N,M,F,2]``, ``points [B,L,2]`` ->
+    ``[B,N,M,L]``. Slow; for tests and the benchmark baseline."""
+    B, N, M, F, _ = trajectories.shape
+    L = points.shape[1]
+    if point_mask is None:
+        point_mask = torch.ones(B, L, dtype=torch.bool)
+    out = torch.zeros(B, N, M, L, dtype=torch.bool)
+    for b in range(B):
+        for n in range(N):
+            for m in range(M):
+                pooled: set[int] = set()
+                for f in range(F):
+                    dist = (points[b] - trajectories[b, n, m, f]).norm(dim=-1)
+                    pooled.update((dist < radius).nonzero().flatten().tolist())
+                for l in pooled:
+                    if point_mask[b, l]:
+                        out[b, n, m, l] = True
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Algorithm 2: distance-wise proposal grouping
+# --------------------------------------------------------------------------------------------
+def group_mask(trajectories: Tensor, scores: Tensor, distance: float, min_score: float,
+               agent_mask: Tensor | None = None) -> Tensor:
+    """Neighbour proposals grouped with each proposal (Algorithm 2 as a mask).
+
+    Args:
+        trajectories: ``[B,N,M,F,2]``.
+        scores: ``[B,N,M]`` proposal probabilities.
+        distance: ``D`` (>= 0).
+        min_score: ``T`` (>= 0).
+        agent_mask: ``[B,N]`` bool, valid agents (default all).
+
+    Returns:
+        ``[B,N,M,N,M]`` bool: entry ``[b,i,m,j,m']`` is True iff ``j != i``, agent ``j`` is valid,
+        ``scores[b,j,m'] > min_score`` and ``min_f ||traj[b,i,m,f] - traj[b,j,m',f]|| <
+        distance``.
+    """
+    if trajectories.dim() != 5 or trajectories.shape[-1] != 2:
+        raise ValueError(f"group_mask(trajectories): expected shape [B,N,M,F,2], got "
+                         f"{list(trajectories.shape)}")
+    B, N, M = trajectories.shape[:3]
+    b_idx = torch.arange(B, device=trajectories.device).repeat_interleave(N)
+    n_idx = torch.arange(N, device=trajectories.device).repeat(B)
+    out = group_mask_targets(trajectories, scores, b_idx, n_idx, distance, min_score, agent_mask)
+    return out.reshape(B, N, M, N, M)
+
+
+def group_mask_targets(trajectories: Tensor, scores: Tensor, b_idx: Tensor, n_idx: Tensor,
+                       distance: float, min_score: float,
+                       agent_mask: Tensor | None = None) -> Tensor:
+    """:func:`group_mask` for a list of query agents ``(b_idx[t], n_idx[t])``, ``t < T``.
+
+    Returns ``[T,M,N,M]``: row ``t`` is ``group_mask(...)[b_idx[t], n_idx[t]]``. Computed in
+    chunks of query agents, so the ``[T,M,N,M,F]`` distances never exist at once.
+    """
+    _check_nonneg("group_mask(distance)", distance)
+    _check_nonneg("group_mask(min_score)", min_score)
+    B, N, M, F, _ = trajectories.shape
+    if scores.shape != (B, N, M):
+        raise ValueError(f"group_mask(scores): expected shape {[B, N, M]}, got "
+                         f"{list(scores.shape)}")
+    if agent_mask is None:
+        agent_mask = torch.ones(B, N, dtype=torch.bool, device=trajectories.device)
+    T = b_idx.shape[0]
+    key_ok = agent_mask[:, :, None] & (scores > min_score)  # [B,N,M]
+    out = torch.zeros(T, M, N, M, dtype=torch.bool, device=trajectories.device)
+    d2 = float(distance) ** 2
+    arange_n = torch.arange(N, device=trajectories.device)
+    chunk = max(1, CHUNK_ELEMENTS // max(1, M * N * M * F))
+    for start in range(0, T, chunk):
+        b, n = b_idx[start:start + chunk], n_idx[start:start + chunk]
+        q = trajectories[b, n]  # [Tc,M,F,2]
+        keys = trajectories[b]  # [Tc,N,M,F,2]
+        diff = q[:, :, None, None] - keys[:, None]  # [Tc,M,N,M,F,2]
+        close = diff.square().sum(-1).amin(-1) < d2  # [Tc,M,N,M]
+        ok = key_ok[b] & (n[:, None] != arange_n)[..., None]  # [Tc,N,M]
+        out[start:start + chunk] = close & ok[:, None]
+    return out
+
+
+def group_mask_reference(trajectories: Tensor, scores: Tensor, distance: float,
+                         min_score: float, agent_mask: Tensor | None = None) -> Tensor:
+    """Algorithm 2 literally, with Python loops. For tests."""
+    B, N, M, F, _ = trajectories.shape
+    if agent_mask is None:
+        agent_mask = torch.ones(B, N, dtype=torch.bool)
+    out = torch.zeros(B, N, M, N, M, dtype=torch.bool)
+    for b in range(B):
+        for i in range(N):
+            for m in range(M):
+                for j in range(N):
+                    if j == i or not agent_mask[b, j]:
+                        continue
+                    for mp in range(M):
+                        if scores[b, j, mp] > min_score:
+                            dist = min(float((trajectories[b, i, m, f]
+                                              - trajectories[b, j, mp, f]).norm())
+                                       for f in range(F))
+                            if dist < distance:
+                                out[b, i, m, j, mp] = True
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Attention over edge lists
+# --------------------------------------------------------------------------------------------
+def edge_softmax(logits: Tensor, index: Tensor, num_groups: int) -> Tensor:
+    """Softmax of ``logits [E,H]`` within groups ``index [E]`` (values in ``[0, num_groups)``)."""
+    if logits.shape[0] == 0:
+        return logits
+    idx = index[:, None].expand_as(logits)
+    gmax = logits.new_full((num_groups, logits.shape[1]), -torch.inf)
+    gmax = gmax.scatter_reduce(0, idx, logits.detach(), reduce="amax", include_self=True)
+    ex = (logits - gmax[index]).exp()
+    denom = logits.new_zeros(num_groups, logits.shape[1]).index_add_(0, index, ex)
+    return ex / denom[index]
+
+
+def edge_attention(q: Tensor, k: Tensor, v: Tensor, query_index: Tensor,
+                   num_queries: int) -> tuple[Tensor, Tensor]:
+    """Multi-head attention over an edge list.
+
+    Args:
+        q: ``[E,H,C]`` the query of each edge's query; k, v: ``[E,H,C]`` each edge's key/value.
+        query_index: ``[E]`` long, which query each edge belongs to.
+        num_queries: ``Q``.
+
+    Returns:
+        ``([Q,H,C], [E,H])``: the attention value per query (zero for a query with no edge) and
+        the attention weights.
+    """
+    scale = q.shape[-1] ** -0.5
+    logits = (q * k).sum(-1) * scale  # [E,H]
+    alpha = edge_softmax(logits, query_index, num_queries)
+    out = v.new_zeros(num_queries, *v.shape[1:])
+    out = out.index_add(0, query_index, alpha.unsqueeze(-1) * v)
+    return out, alpha
