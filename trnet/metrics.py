@@ -11,21 +11,22 @@ made where the evaluators are silent, are in ``docs/metrics.md``):
   them has a maximum pointwise error >= 2 m. brier-minFDE is computed the Argoverse way.
 
 Shapes: ``S`` samples (agents to evaluate), ``M`` modes, ``F`` future steps. Everything is computed
-in float64 on the CPU. Per-sample values are averaged with ``math.fsum``, so the streaming
-:class:`ForecastMetrics` gives exactly the numbers :func:`evaluate` gives on the concatenation.
+in float64 on the CPU. Per-sample values are kept and averaged once with ``math.fsum`` (correctly
+rounded), so the streaming :class:`ForecastMetrics` gives exactly the numbers :func:`evaluate`
+gives on the concatenation.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence, Union
 
 import numpy as np
 import torch
 from torch import Tensor
 
-ArrayLike = Union[Tensor, np.ndarray]
+ArrayLike = Tensor | np.ndarray
 
 CONVENTIONS = ("argoverse", "nuscenes")
 METRIC_KEYS = ("minADE", "minFDE", "MR", "brier_minFDE")
@@ -103,11 +104,14 @@ def _prepare(trajectories: object, scores: object, future: object,
 
     keep = mask.any(dim=1)
     num_skipped = int(S - keep.sum())
-    traj, sc, fut, mask = traj[keep], sc[keep], fut[keep], mask[keep]
+    if num_skipped:
+        traj, sc, fut, mask = traj[keep], sc[keep], fut[keep], mask[keep]
 
-    _first_bad("future", ~torch.isfinite(fut) & mask[..., None], "finite values where valid")
-    _first_bad("trajectories", ~torch.isfinite(traj) & mask[:, None, :, None],
-               "finite values at valid future steps")
+    if not bool(torch.isfinite(fut).all()):
+        _first_bad("future", ~torch.isfinite(fut) & mask[..., None], "finite values where valid")
+    if not bool(torch.isfinite(traj).all()):
+        _first_bad("trajectories", ~torch.isfinite(traj) & mask[:, None, :, None],
+                   "finite values at valid future steps")
     _first_bad("scores", ~torch.isfinite(sc), "finite values")
     _first_bad("scores", sc < 0, "non-negative mode probabilities",
                "pass probabilities (a softmax over the modes), not logits")
@@ -196,8 +200,7 @@ def _score_order(scores: Tensor, convention: str) -> Tensor:
 
 
 def _select(err: _ModeErrors, k: int, miss_threshold: float, convention: str) -> PerSample:
-    S, M = err.scores.shape
-    kk = min(k, M)
+    kk = min(k, err.scores.shape[1])
     order = _score_order(err.scores, convention)[:, :kk]  # [S,kk]
     prob = err.scores.gather(1, order)
     total = _ordered_sum(prob, dim=1)
@@ -314,8 +317,8 @@ class ForecastMetrics:
     """Streaming version of :func:`evaluate`.
 
     ``compute()`` after several ``update`` calls returns exactly what :func:`evaluate` returns
-    on the concatenated inputs (per-sample values are kept, 4 numbers a sample, and averaged with
-    ``math.fsum``, so the result does not depend on how the samples were split into batches).
+    on the concatenated inputs: per-sample values are kept (4 numbers a sample) and averaged
+    once, so the result does not depend on how the samples were split into batches.
     """
 
     def __init__(self, k: int = 6, miss_threshold: float = 2.0,

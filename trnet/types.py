@@ -44,7 +44,7 @@ def _check_shape(name: str, t: object, expected: Sequence[int | None], dtype_kin
 
 
 def _check_finite(name: str, t: Tensor, mask: Tensor | None = None) -> None:
-    bad = ~torch.isfinite(t)
+    bad = ~torch.isfinite(t.detach())
     if mask is not None:
         while mask.dim() < bad.dim():
             mask = mask.unsqueeze(-1)
@@ -143,7 +143,7 @@ class Proposals:
         _check_finite("Proposals.features", self.features, valid)
         _check_finite("Proposals.origins", self.origins, valid)
         _check_finite("Proposals.headings", self.headings, valid)
-        s = self.scores[valid]
+        s = self.scores.detach()[valid]
         if s.numel():
             lo, hi = float(s.min()), float(s.max())
             if lo < 0 or hi > 1:

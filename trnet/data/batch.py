@@ -57,14 +57,18 @@ def headings_from_positions(positions: np.ndarray, valid: np.ndarray, current_in
         return (np.concatenate([h for h, _ in parts]), np.concatenate([u for _, u in parts]))
     p = positions.astype(np.float64)
     steps = np.arange(T)
-    # d[a, t, s] = |p[a,t] - p[a,s]|, considered only for valid s < t
-    diff = p[:, :, None, :] - p[:, None, :, :]
-    far = (np.einsum("atsc,atsc->ats", diff, diff) >= min_dist * min_dist)
-    ok = far & valid[:, :, None] & valid[:, None, :] & (steps[None, :] < steps[:, None])[None]
-    anchor = np.where(ok, steps[None, None, :], -1).max(-1)  # [A,T], latest far step or -1
-    defined = anchor >= 0
+    # ok[a, t, s]: s < t, both valid, and |p[a,t] - p[a,s]| >= min_dist
+    dx = p[:, :, None, 0] - p[:, None, :, 0]
+    dy = p[:, :, None, 1] - p[:, None, :, 1]
+    ok = (dx * dx + dy * dy) >= min_dist * min_dist
+    ok &= valid[:, :, None]
+    ok &= valid[:, None, :]
+    ok &= np.tri(T, T, -1, dtype=bool)
+    rev = ok[:, :, ::-1]
+    defined = rev.any(-1)
+    anchor = np.where(defined, T - 1 - rev.argmax(-1), 0)  # [A,T], latest far step
     a_idx = np.arange(A)[:, None]
-    dvec = p - p[a_idx, np.maximum(anchor, 0)]
+    dvec = p - p[a_idx, anchor]
     raw = np.arctan2(dvec[..., 1], dvec[..., 0])
     # rule 2: carry the last defined heading forward
     last = np.maximum.accumulate(np.where(defined, steps[None, :], -1), axis=1)

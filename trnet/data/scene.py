@@ -131,7 +131,8 @@ class SkipReport:
     """What a reader left out, and why: counts per reason and the names (files, scenes) involved.
 
     Readers never drop input silently; they return a report next to their scenes. ``kept``
-    counts the scenes produced; ``counts[reason]`` the items skipped for ``reason``.
+    counts the scenes produced; ``counts[reason]`` the items left out for ``reason`` (files,
+    windows, or tracks, as the reason says); ``names[reason]`` the files / scenes involved.
     """
 
     kept: int = 0
@@ -176,7 +177,8 @@ class SkipReport:
 
     def summary(self, max_names: int = 5) -> str:
         """One line per reason, with the first few names."""
-        lines = [f"kept {self.kept}, skipped {self.skipped}"]
+        lines = [f"kept {self.kept} scenes; left out {self.skipped} items"
+                 + (":" if self.counts else "")]
         for reason, n in sorted(self.counts.items()):
             names = self.names.get(reason, [])
             shown = ", ".join(names[:max_names]) + (" ..." if len(names) > max_names else "")

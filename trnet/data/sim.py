@@ -13,9 +13,11 @@ rules), ``roundabout`` (roundabout-v0, a two-lane ring with four entries) and ``
   and keep spawning new ones at the road entries (each with a random reachable destination), and
   remove vehicles that reach the end of an exit road. Vehicles that appear or leave mid-window
   get ``valid = False`` outside their lifetime.
-- **Ego.** The env's controlled vehicle is one of the agents (id ``ego``); it gets a random
-  meta-action (faster / slower / lane change / idle) once per second from
-  ``numpy.random.default_rng``.
+- **Ego.** The env's controlled vehicle is one of the agents (id ``ego``). By default
+  (``ego="idm"``) it is replaced by an IDM vehicle with a random reachable destination, like
+  the others; with ``ego="random"`` it keeps the env's meta-actions and gets a random one
+  (faster / slower / lane change / idle) once per second from ``numpy.random.default_rng``:
+  that ego causes a crash in 30-70% of the episodes, so it is not the default.
 - **Window.** After ``warmup`` seconds of simulation, ``past + future`` steps are recorded;
   ``current_index = past - 1`` (so ``past`` counts the current step, as in Argoverse 1's 20/30).
 - **Targets.** Vehicles valid over the whole window that travel at least ``min_travel`` metres
@@ -66,6 +68,9 @@ class Traffic:
     speed: tuple[float, float]  # mean, std of a new vehicle's speed [m/s]
     min_gap: float  # no new vehicle closer than this to another one [m]
     config: dict[str, Any] = field(default_factory=dict)  # env config overrides
+    # give-way rule: vehicles on these roads yield, at the road's end, to vehicles on `priority`
+    give_way: tuple[tuple[str, str], ...] = ()
+    priority: tuple[tuple[str, str], ...] = ()
 
 
 _INTERSECTION_IN = tuple((f"o{i}", f"ir{i}", 0) for i in range(4))
@@ -93,12 +98,15 @@ TRAFFIC: dict[str, Traffic] = {
         entries=_ROUNDABOUT_IN,
         exits=("exr", "sxr", "nxr", "wxr"),
         destinations=("exr", "sxr", "nxr", "wxr"),
-        populate=_RING + tuple(lane[:2] for lane in _ROUNDABOUT_IN)
+        # not on the ring: vehicles placed there crash at the entries in about half the episodes
+        populate=tuple(lane[:2] for lane in _ROUNDABOUT_IN)
         + (("ses", "se"), ("ees", "ee"), ("nes", "ne"), ("wes", "we")),
         extra_vehicles=8,
         entry_rate=0.15,
         speed=(12.0, 2.0),
         min_gap=12.0,
+        give_way=(("ses", "se"), ("ees", "ee"), ("nes", "ne"), ("wes", "we")),
+        priority=_RING,
     ),
     "merge": Traffic(
         env_id="merge-v0",
@@ -153,7 +161,9 @@ def episode_seeds(seed: int, name: str, episode: int) -> tuple[int, np.random.Ge
 class _Episode:
     """One env episode stepped at ``10 * substeps`` Hz with our own traffic on top."""
 
-    def __init__(self, env: Any, traffic: Traffic, rng: np.random.Generator, substeps: int):
+    def __init__(
+        self, env: Any, traffic: Traffic, rng: np.random.Generator, substeps: int, ego: str
+    ):
         self.env, self.traffic, self.rng, self.substeps = env, traffic, rng, substeps
         self.u = env.unwrapped
         self.road = self.u.road
@@ -164,12 +174,26 @@ class _Episode:
         self.ids: dict[int, str] = {}
         self.keep: list[Any] = []  # hold references so that id() stays unique
         self.steps = 0
+        self.random_ego = ego == "random"
+        self.egos = list(self.u.controlled_vehicles)
+        if not self.random_ego:
+            self.egos = [self._to_idm(v) for v in self.egos]
+
+    def _to_idm(self, v: Any) -> Any:
+        """Replace the controlled vehicle ``v`` by an IDM vehicle in the same state."""
+        idm = self.vehicle_class.create_from(v)
+        dest = self._destination(idm.lane_index)
+        if dest is not None:
+            idm.plan_route_to(dest)
+        idm.randomize_behavior()
+        self.road.vehicles[self.road.vehicles.index(v)] = idm
+        return idm
 
     def agent_id(self, v: Any) -> str:
         key = id(v)
         if key not in self.ids:
             self.keep.append(v)
-            ego = v in self.u.controlled_vehicles
+            ego = any(v is e for e in self.egos)
             self.ids[key] = "ego" if ego else f"v{len(self.ids)}"
         return self.ids[key]
 
@@ -218,7 +242,7 @@ class _Episode:
                 self._add(entry, float(self.rng.uniform(0.0, 3.0)))
         leaving = []
         for v in self.road.vehicles:
-            if v in self.u.controlled_vehicles or v.lane_index[1] not in self.traffic.exits:
+            if any(v is e for e in self.egos) or v.lane_index[1] not in self.traffic.exits:
                 continue
             s, _ = v.lane.local_coordinates(v.position)
             if s >= v.lane.length - 5.0:
@@ -226,11 +250,44 @@ class _Episode:
         for v in leaving:
             self.road.vehicles.remove(v)
 
+    def give_way(self) -> None:
+        """Slow vehicles near the end of a give-way road so they can stop 2 m before it while a
+        priority vehicle is within ``4 m + 2.5 s`` of the merge point and heading to it (or
+        within 6 m of it); highway-env's IDM has no notion of right of way at a roundabout."""
+        rule = self.traffic
+        if not rule.give_way:
+            return
+        prio = [v for v in self.road.vehicles if v.lane_index[:2] in rule.priority]
+        for v in self.road.vehicles:
+            if v.lane_index[:2] not in rule.give_way:
+                if hasattr(v, "_trnet_speed"):  # left the give-way road: restore
+                    v.target_speed = v._trnet_speed
+                    del v._trnet_speed
+                continue
+            lane = v.lane
+            merge = lane.position(lane.length, 0.0)
+            remaining = lane.length - lane.local_coordinates(v.position)[0]
+            busy = False
+            for w in prio:
+                gap = merge - w.position
+                dist = float(np.linalg.norm(gap))
+                ahead = float(np.cos(w.heading) * gap[0] + np.sin(w.heading) * gap[1]) > 0
+                if dist < 6.0 or (ahead and dist < 4.0 + 2.5 * w.speed):
+                    busy = True
+                    break
+            if not hasattr(v, "_trnet_speed"):
+                v._trnet_speed = v.target_speed
+            if busy and remaining < 35.0:
+                v.target_speed = math.sqrt(2.0 * 3.0 * max(remaining - 2.0, 0.0))
+            else:
+                v.target_speed = v._trnet_speed
+
     # --- stepping ----------------------------------------------------------------------------
     def step(self) -> None:
         """Advance 0.1 s: a new ego action every second, ``substeps`` integration steps."""
-        if self.steps % 10 == 0 and self.u.controlled_vehicles:
+        if self.random_ego and self.steps % 10 == 0 and self.egos:
             self.u.action_type.act(self.actions[int(self.rng.integers(len(self.actions)))])
+        self.give_way()
         for _ in range(self.substeps):
             self.road.act()
             self.road.step(DT / self.substeps)
@@ -298,8 +355,11 @@ class SimOptions:
     substeps: int = 1  # integration steps per 0.1 s record step
     lane_spacing: float = 2.0  # metres between map points along a lane
     min_travel: float = 2.0  # metres a target must travel over the window
+    ego: str = "idm"  # "idm": the controlled vehicle drives like the others; "random": actions
 
     def __post_init__(self) -> None:
+        if self.ego not in ("idm", "random"):
+            raise ValueError(f"ego: expected 'idm' or 'random', got {self.ego!r}")
         if self.past < 1 or self.future < 1:
             raise ValueError(f"past/future: expected >= 1, got {self.past}/{self.future}")
         if self.substeps < 1:
@@ -329,7 +389,7 @@ def simulate_episode(
     reset_seed, rng = episode_seeds(seed, name, episode)
     _restore_vehicle_class_defaults()
     env.reset(seed=reset_seed)
-    ep = _Episode(env, traffic, rng, opts.substeps)
+    ep = _Episode(env, traffic, rng, opts.substeps, opts.ego)
     ep.populate()
     for _ in range(round(opts.warmup / DT)):
         ep.step()
@@ -364,6 +424,7 @@ def simulate_episode(
             "reset_seed": reset_seed,
             "simulation_hz": 10 * opts.substeps,
             "warmup_s": opts.warmup,
+            "ego": opts.ego,
             "lane_ids": lane_ids,
             "crashed": [ids[a] for a in np.flatnonzero(crashed.any(axis=1))],
         },

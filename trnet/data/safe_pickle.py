@@ -1,0 +1,97 @@
+"""A restricted unpickler for foreign data pickles (ScenarioNet): numpy arrays and builtin
+containers, nothing else.
+
+``pickle`` runs code: every global a pickle names is imported and may be called. This unpickler
+resolves only the globals on an allow-list (what numpy needs to rebuild arrays, dtypes and
+scalars, plus plain builtin types and ``collections`` containers); any other global raises
+:class:`ForbiddenGlobalError` *before* it is imported or called. Persistent ids are refused too.
+"""
+
+from __future__ import annotations
+
+import collections
+import io
+import os
+import pickle
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+
+class ForbiddenGlobalError(pickle.UnpicklingError):
+    """The pickle names a global outside the allow-list."""
+
+    def __init__(self, module: str, name: str, source: str) -> None:
+        super().__init__(f"{source}: refusing to unpickle the global {module}.{name}: only numpy "
+                         f"arrays and builtin containers are allowed (is this file a data "
+                         f"pickle from a trusted source?)")
+        self.module, self.name, self.source = module, name, source
+
+
+def _numpy_attr(path: str) -> Callable[[], Any]:
+    """Resolve ``numpy._core.<...>`` (numpy 2) or ``numpy.core.<...>`` (numpy 1) lazily."""
+    def get() -> Any:
+        mod, _, attr = path.rpartition(".")
+        for root in ("numpy._core", "numpy.core"):
+            try:
+                module = __import__(f"{root}.{mod}", fromlist=[attr])
+                return getattr(module, attr)
+            except (ImportError, AttributeError):
+                continue
+        raise pickle.UnpicklingError(f"numpy has no {path}")
+    return get
+
+
+_NUMPY_CORE = {
+    "multiarray._reconstruct": _numpy_attr("multiarray._reconstruct"),
+    "multiarray.scalar": _numpy_attr("multiarray.scalar"),
+    "numeric._frombuffer": _numpy_attr("numeric._frombuffer"),
+}
+
+ALLOWED: dict[tuple[str, str], Callable[[], Any]] = {
+    ("numpy", "ndarray"): lambda: np.ndarray,
+    ("numpy", "dtype"): lambda: np.dtype,
+    **{(f"{root}.{k.split('.')[0]}", k.split(".")[1]): v
+       for root in ("numpy.core", "numpy._core") for k, v in _NUMPY_CORE.items()},
+    ("collections", "defaultdict"): lambda: collections.defaultdict,
+    ("collections", "OrderedDict"): lambda: collections.OrderedDict,
+    ("collections", "deque"): lambda: collections.deque,
+    **{("builtins", t.__name__): (lambda t=t: t)
+       for t in (int, float, complex, bool, str, bytes, bytearray, list, tuple, dict, set,
+                 frozenset, slice, range)},
+}
+
+
+class SafeUnpickler(pickle.Unpickler):
+    """``pickle.Unpickler`` that only resolves :data:`ALLOWED` globals.
+
+    Args:
+        file: a binary file object.
+        source: a name for error messages (the file path).
+    """
+
+    def __init__(self, file: Any, source: str = "<pickle>") -> None:
+        super().__init__(file)
+        self.source = source
+
+    def find_class(self, module: str, name: str) -> Any:
+        resolve = ALLOWED.get((module, name))
+        if resolve is None:
+            raise ForbiddenGlobalError(module, name, self.source)
+        return resolve()
+
+    def persistent_load(self, pid: Any) -> Any:
+        raise pickle.UnpicklingError(f"{self.source}: refusing persistent id {pid!r}")
+
+
+def safe_load(path: str | os.PathLike) -> Any:
+    """Unpickle ``path`` with :class:`SafeUnpickler`."""
+    p = Path(path)
+    with open(p, "rb") as fh:
+        return SafeUnpickler(fh, str(p)).load()
+
+
+def safe_loads(data: bytes, source: str = "<bytes>") -> Any:
+    """Unpickle ``data`` with :class:`SafeUnpickler`."""
+    return SafeUnpickler(io.BytesIO(data), source).load()
