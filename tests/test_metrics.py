@@ -157,6 +157,8 @@ def test_mask_skips_empty_samples_and_ignores_nan_padding():
     r = evaluate(traj, scores, fut, mask, k=3)
     assert r == {**evaluate(TRAJ, SCORES, FUTURE, k=3), "num_skipped": 1}
     assert r["num_samples"] == 1
+    assert per_sample(traj, scores, fut, mask, k=3).index.tolist() == [0]
+    assert per_sample(traj.flip(0), scores, fut.flip(0), mask.flip(0), k=3).index.tolist() == [1]
     # every sample skipped: NaN metrics, nothing hidden
     r = evaluate(TRAJ, SCORES, FUTURE, torch.zeros(1, 2, dtype=torch.bool))
     assert r["num_samples"] == 0 and r["num_skipped"] == 1
@@ -354,6 +356,18 @@ def test_bad_inputs_name_the_argument(kwargs, match):
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
         evaluate(**args)
+
+
+def test_error_indices_refer_to_the_callers_samples():
+    # sample 0 is skipped (no valid step); the bad values are in sample 1.
+    traj, fut = torch.cat([TRAJ, TRAJ]), torch.cat([FUTURE, FUTURE])
+    mask = torch.tensor([[False, False], [True, True]])
+    scores = t([[0.0, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    with pytest.raises(ValueError, match="zero for sample 1"):
+        evaluate(traj, scores, fut, mask)
+    scores = t([[float("nan")] * 3, [0.2, -1.0, 0.5]])
+    with pytest.raises(ValueError, match=r"1 offending entries, first at index \(1, 1\)"):
+        evaluate(traj, scores, fut, mask)
 
 
 def test_nan_trajectory_at_masked_step_is_allowed():

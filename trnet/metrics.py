@@ -79,6 +79,7 @@ class _Inputs:
     scores: Tensor  # [S',M]
     future: Tensor  # [S',F,2], zero where not valid
     mask: Tensor  # [S',F] bool
+    index: Tensor  # [S'] long, position of each evaluated sample in the caller's S
     num_skipped: int
 
 
@@ -102,21 +103,23 @@ def _prepare(trajectories: object, scores: object, future: object,
             _fail("future_mask", "a bool array", mask.dtype)
         _check_shape("future_mask", mask, [S, F], "SF")
 
+    # Checked before the skipped samples are dropped, so that error indices are the caller's.
     keep = mask.any(dim=1)
-    num_skipped = int(S - keep.sum())
-    if num_skipped:
-        traj, sc, fut, mask = traj[keep], sc[keep], fut[keep], mask[keep]
-
     if not bool(torch.isfinite(fut).all()):
         _first_bad("future", ~torch.isfinite(fut) & mask[..., None], "finite values where valid")
     if not bool(torch.isfinite(traj).all()):
         _first_bad("trajectories", ~torch.isfinite(traj) & mask[:, None, :, None],
                    "finite values at valid future steps")
-    _first_bad("scores", ~torch.isfinite(sc), "finite values")
-    _first_bad("scores", sc < 0, "non-negative mode probabilities",
+    _first_bad("scores", ~torch.isfinite(sc) & keep[:, None], "finite values")
+    _first_bad("scores", (sc < 0) & keep[:, None], "non-negative mode probabilities",
                "pass probabilities (a softmax over the modes), not logits")
+
+    index = keep.nonzero().squeeze(1)
+    num_skipped = int(S - index.numel())
+    if num_skipped:
+        traj, sc, fut, mask = traj[keep], sc[keep], fut[keep], mask[keep]
     fut = torch.where(mask[..., None], fut, torch.zeros((), dtype=torch.float64))
-    return _Inputs(traj, sc, fut, mask, num_skipped)
+    return _Inputs(traj, sc, fut, mask, index, num_skipped)
 
 
 def _check_config(k: object, miss_threshold: object, convention: object) -> None:
@@ -144,6 +147,7 @@ class _ModeErrors:
     fde: Tensor  # [S,M] displacement at the last valid step
     max_dist: Tensor  # [S,M] largest displacement over the valid steps
     scores: Tensor  # [S,M]
+    index: Tensor  # [S] position in the caller's input
     num_skipped: int
 
 
@@ -160,7 +164,7 @@ def _mode_errors(inp: _Inputs) -> _ModeErrors:
     last = torch.where(inp.mask, torch.arange(F), -1).amax(dim=1)  # [S]
     fde = dist.gather(2, last[:, None, None].expand(-1, dist.shape[1], 1)).squeeze(2)
     max_dist = torch.where(valid, dist, torch.full((), -math.inf, dtype=torch.float64)).amax(2)
-    return _ModeErrors(ade, fde, max_dist, inp.scores, inp.num_skipped)
+    return _ModeErrors(ade, fde, max_dist, inp.scores, inp.index, inp.num_skipped)
 
 
 # --- selection ---------------------------------------------------------------------------------
@@ -175,6 +179,7 @@ class PerSample:
         brier_fde: ``[S']`` float64, minFDE + (1 - p)^2 with p the FDE-best mode's renormalised
             probability among the top k.
         best_mode: ``[S']`` long, index (into the input's M modes) of the FDE-best top-k mode.
+        index: ``[S']`` long, position of each evaluated sample in the input's S samples.
         num_skipped: samples dropped because their future had no valid step.
     """
 
@@ -183,6 +188,7 @@ class PerSample:
     miss: Tensor
     brier_fde: Tensor
     best_mode: Tensor
+    index: Tensor
     num_skipped: int
 
 
@@ -191,8 +197,9 @@ def _score_order(scores: Tensor, convention: str) -> Tensor:
 
     argoverse-api sorts the negated scores with a stable sort (``np.argsort(-p, kind="stable")``):
     tied modes keep their input order. The nuScenes devkit flips an ascending ``np.argsort``
-    (``np.flip(p.argsort())``); numpy's default sort is stable on rows of up to 16 modes (its
-    insertion-sort path, on CPUs without AVX-512), so tied modes come in reverse input order.
+    (``np.flip(p.argsort())``). With the devkit's numpy 1.26 on CPUs without AVX-512, numpy's
+    default sort is stable on rows of up to 16 modes, so tied modes come in reverse input order;
+    elsewhere the devkit's order among exact ties is arbitrary (see docs/metrics.md).
     """
     if convention == "argoverse":
         return torch.sort(-scores, dim=1, stable=True).indices
@@ -205,9 +212,9 @@ def _select(err: _ModeErrors, k: int, miss_threshold: float, convention: str) ->
     prob = err.scores.gather(1, order)
     total = _ordered_sum(prob, dim=1)
     if bool((total <= 0).any()):
-        i = int((total <= 0).nonzero()[0])
+        i = int(err.index[(total <= 0).nonzero()[0]])
         _fail("scores", f"a positive sum over the top {kk} modes of every sample",
-              f"zero for evaluated sample {i}")
+              f"zero for sample {i}")
     prob = prob / total[:, None]
     fde = err.fde.gather(1, order)
     ade = err.ade.gather(1, order)
@@ -223,7 +230,7 @@ def _select(err: _ModeErrors, k: int, miss_threshold: float, convention: str) ->
         min_ade = ade.amin(dim=1)
         miss = (err.max_dist.gather(1, order) >= miss_threshold).all(dim=1)
     best_mode = order.gather(1, best).squeeze(1)
-    return PerSample(min_ade, min_fde, miss, brier, best_mode, err.num_skipped)
+    return PerSample(min_ade, min_fde, miss, brier, best_mode, err.index, err.num_skipped)
 
 
 def per_sample(

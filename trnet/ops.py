@@ -2,11 +2,14 @@
 
 Both masks are exact, and both avoid materialising a ``[..., M, F, L]`` float tensor at once:
 
-* :func:`tube_mask` bounds each window of ``w`` consecutive waypoints by a disk (centre ``c``,
-  radius ``r``). For a point ``p`` the triangle inequality gives, for every waypoint in the window,
-  ``|p-c| - r <= |p-y_f| <= |p-c| + r``. So a point is surely inside the tube when some window has
-  ``|p-c| < tau - r``, surely outside when every window has ``|p-c| >= tau + r``, and only the
-  thin band in between is checked waypoint by waypoint. The coarse pass is chunked over ``L``.
+* :func:`tube_mask` pre-filters with a coarse bound: only the points inside a trajectory's
+  bounding box grown by ``tau`` are candidates (found through strips of y-sorted points, so a
+  trajectory never scans all ``L`` points). It then bounds each window of ``w`` consecutive
+  waypoints by a disk (centre ``c``, radius ``r``); the triangle inequality gives, for every
+  waypoint in the window, ``|p-c| - r <= |p-y_f| <= |p-c| + r``. So a candidate is surely inside
+  the tube when some window has ``|p-c| < tau - r``, surely outside when every window has
+  ``|p-c| >= tau + r``, and only the band in between is checked waypoint by waypoint. Candidates
+  are processed in chunks.
 * :func:`group_mask` works chunk by chunk over the query agents.
 
 :func:`edge_softmax` and :func:`edge_attention` run attention over an explicit edge list (query
@@ -94,52 +97,102 @@ def tube_mask(trajectories: Tensor, points: Tensor, radius: float,
 
 def _tube_mask_grouped(traj: Tensor, pts: Tensor, pmask: Tensor, radius: float,
                        window: int) -> Tensor:
-    """``traj [G,T,F,2]``, ``pts [G,L,2]``, ``pmask [G,L]`` -> ``[G,T,L]`` bool."""
+    """``traj [G,T,F,2]``, ``pts [G,L,2]``, ``pmask [G,L]`` -> ``[G,T,L]`` bool.
+
+    1. Bucket the valid points into vertical strips (width ``radius``), sorted by y inside each.
+    2. Each trajectory's bounding box, grown by ``radius``, covers a few strips; inside a strip its
+       candidates are one contiguous run of the sorted points (two ``searchsorted`` calls).
+    3. Candidates are classified with the window disks (surely in / surely out), and only the
+       undecided ones are checked waypoint by waypoint.
+    Work is chunked so that at most ``CHUNK_ELEMENTS`` candidates are alive at once.
+    """
     G, T, F, _ = traj.shape
     L = pts.shape[1]
-    out = torch.zeros(G, T, L, dtype=torch.bool, device=traj.device)
-    if G * T * L == 0 or radius == 0:
+    dev = traj.device
+    out = torch.zeros(G, T, L, dtype=torch.bool, device=dev)
+    gi, li = pmask.nonzero(as_tuple=True)
+    if G * T * F == 0 or gi.numel() == 0 or radius == 0:
         return out
     work = torch.promote_types(traj.dtype, torch.float32)
     # Centre every group on its points' mean so that float error stays small.
     centre = pts.to(work).mean(1, keepdim=True)
     traj = traj.to(work) - centre.unsqueeze(1)
     pts = pts.to(work) - centre
+    r = float(radius)
+
+    # 1. strips of valid points, sorted by (group, strip, y)
+    px, py = pts[gi, li].unbind(-1)
+    xmin, ymin = float(px.min()), float(py.min())
+    yspan = float(py.max()) - ymin
+    width = max(r, (float(px.max()) - xmin) / 4096, 1e-6)
+    S = int((float(px.max()) - xmin) // width) + 1
+    strip = ((px - xmin) / width).floor().long().clamp_(0, S - 1)
+    big = yspan + 2.0
+    key = (gi * S + strip).double() * big + (py - ymin).double()
+    order = key.argsort()
+    key = key[order]
+    spts = torch.stack([px, py], -1)[order]  # [P,2]
+    sl = li[order]
+
+    # 2. (trajectory, strip) pairs and their candidate runs
+    lo = traj.amin(2) - r  # [G,T,2]
+    hi = traj.amax(2) + r
+    s0 = ((lo[..., 0] - xmin) / width).floor().clamp(min=0)
+    s1 = ((hi[..., 0] - xmin) / width).floor().clamp(max=S - 1)
+    n_strips = (s1 - s0 + 1).clamp(min=0).long().flatten()  # [G*T]
+    traj_of_pair = torch.arange(G * T, device=dev).repeat_interleave(n_strips)
+    first = torch.cumsum(n_strips, 0) - n_strips
+    strip_of_pair = s0.flatten().long()[traj_of_pair] + (
+        torch.arange(traj_of_pair.numel(), device=dev) - first[traj_of_pair])
+    g_of_pair = traj_of_pair // T
+    bucket = (g_of_pair * S + strip_of_pair).double() * big
+    ylo = (lo[..., 1].flatten()[traj_of_pair] - ymin).clamp(0, yspan + 1).double()
+    yhi = (hi[..., 1].flatten()[traj_of_pair] - ymin).clamp(-1, yspan + 1).double()
+    start = torch.searchsorted(key, bucket + ylo)
+    stop = torch.searchsorted(key, bucket + yhi, right=True)
+    length = (stop - start).clamp(min=0)
+
+    # window disks for the coarse classification
     w = max(1, min(window, F))
     W = -(-F // w)
     pad = W * w - F
-    if pad:  # repeat the last waypoint: the minimum over F does not change
-        traj_p = torch.cat([traj, traj[:, :, -1:].expand(G, T, pad, 2)], 2)
-    else:
-        traj_p = traj
-    win = traj_p.reshape(G, T, W, w, 2)
-    centres = win.mean(3)  # [G,T,W,2]
-    rad = (win - centres.unsqueeze(3)).norm(dim=-1).amax(3)  # [G,T,W]
-    # Float slack for the matmul-based cdist (only widens the exact-check band).
-    scale = float(traj.abs().amax()) + float(pts.abs().amax()) + radius
-    eps = 16 * torch.finfo(work).eps * scale * scale / max(radius, 1e-6) + 1e-6
-    lo = (radius - rad - eps).reshape(G, T * W, 1)
-    hi = (radius + rad + eps).reshape(G, T * W, 1)
-    chunk = max(1, CHUNK_ELEMENTS // max(1, G * T * W))
-    c_flat = centres.reshape(G, T * W, 2)
-    r2 = radius * radius
-    for start in range(0, L, chunk):
-        stop = min(L, start + chunk)
-        d = torch.cdist(c_flat, pts[:, start:stop])  # [G, T*W, Lc]
-        inside = (d < lo).reshape(G, T, W, -1).any(2)
-        maybe = (d < hi).reshape(G, T, W, -1).any(2) & ~inside
-        inside &= pmask[:, None, start:stop]
-        maybe &= pmask[:, None, start:stop]
-        g, t, l = maybe.nonzero(as_tuple=True)
-        if g.numel():
-            hit = torch.zeros(g.numel(), dtype=torch.bool, device=traj.device)
-            step = max(1, CHUNK_ELEMENTS // max(1, F))
-            for k in range(0, g.numel(), step):
-                sl = slice(k, k + step)
-                diff = traj[g[sl], t[sl]] - pts[g[sl], start + l[sl]].unsqueeze(1)  # [K,F,2]
-                hit[sl] = (diff.square().sum(-1).amin(1) < r2)
-            inside[g[hit], t[hit], l[hit]] = True
-        out[:, :, start:stop] = inside
+    traj_p = torch.cat([traj, traj[:, :, -1:].expand(G, T, pad, 2)], 2) if pad else traj
+    win = traj_p.reshape(G * T, W, w, 2)
+    centres = win.mean(2)  # [G*T,W,2]
+    rad = (win - centres.unsqueeze(2)).norm(dim=-1).amax(2)  # [G*T,W]
+    flat_traj = traj.reshape(G * T, F, 2)
+    out_flat = out.view(G * T, L)
+
+    # 3. candidates, chunk by chunk
+    r2 = r * r
+    cum = torch.cumsum(length, 0)
+    total = int(cum[-1]) if cum.numel() else 0
+    budget = max(1, CHUNK_ELEMENTS // max(1, W))
+    lo_pair = 0
+    while lo_pair < length.numel() and total:
+        base = int(cum[lo_pair - 1]) if lo_pair else 0
+        hi_pair = int(torch.searchsorted(cum, torch.tensor(base + budget, device=dev,
+                                                           dtype=cum.dtype), right=True))
+        hi_pair = max(hi_pair, lo_pair + 1)
+        ln = length[lo_pair:hi_pair]
+        k = int(ln.sum())
+        if k:
+            pair = torch.arange(lo_pair, hi_pair, device=dev).repeat_interleave(ln)
+            offs = torch.cumsum(ln, 0) - ln
+            idx = start[pair] + torch.arange(k, device=dev) - offs[pair - lo_pair]
+            tj = traj_of_pair[pair]
+            pt = spts[idx]  # [K,2]
+            d2 = (centres[tj] - pt[:, None]).square_().sum(-1)  # [K,W]
+            rr = rad[tj]
+            inner = (r - rr).clamp(min=0)
+            hit = (d2 < inner * inner).any(1)
+            maybe = (d2 < (r + rr).square()).any(1) & ~hit
+            mi = maybe.nonzero().squeeze(1)
+            if mi.numel():
+                diff = flat_traj[tj[mi]] - pt[mi, None]  # [K',F,2]
+                hit[mi] = diff.square_().sum(-1).amin(1) < r2
+            out_flat[tj[hit], sl[idx[hit]]] = True
+        lo_pair = hi_pair
     return out
 
 

@@ -102,8 +102,12 @@ class TemporalSelfAttention(nn.Module):
         if last_only:
             q = q[:, :, -1:]
             attn_mask = None if attn_mask is None else attn_mask[-1:]
-        p = self.dropout if self.training else 0.0
-        out = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask, dropout_p=p)
+        # explicit matmuls: with S=21 and D/H=8 they beat the fused CPU kernels
+        scores = torch.matmul(q * (D // H) ** -0.5, k.transpose(-1, -2))  # [N,H,S_q,S]
+        if attn_mask is not None:
+            scores = scores + attn_mask
+        weights = F.dropout(torch.softmax(scores, dim=-1), self.dropout, self.training)
+        out = torch.matmul(weights, v)  # [N,H,S_q,d]
         out = out.permute(2, 0, 1, 3).reshape(out.shape[2], N, D)
         return self.out_proj(out)
 

@@ -44,8 +44,12 @@ class HiVTConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "HiVTConfig":
         """Pick the known keys (an official ``hyper_parameters`` dict has many more)."""
-        names = {f.name: f.type for f in dataclasses.fields(cls)}
-        kw = {k: v for k, v in d.items() if k in names}
+        defaults = cls()
+        kw = {}
+        for f in dataclasses.fields(cls):
+            if f.name in d and d[f.name] is not None:
+                kind = type(getattr(defaults, f.name))
+                kw[f.name] = kind(d[f.name])
         return cls(**kw)
 
     def to_dict(self) -> dict[str, Any]:

@@ -126,9 +126,13 @@ def kmeans(x: Tensor, k: int, *, max_iter: int = 100, tol: float = 1e-4, init: s
         raise ValueError(f"kmeans(x): expected shape [B,S,D], got {list(x.shape)}")
     B, S, D = x.shape
     rs = as_random_state(random_state)
-    mean = x.mean(1, keepdim=True)
-    xc = x - mean
-    abs_tol = xc.var(1, unbiased=False).mean(-1) * tol                       # [B]
+    # Centring and tolerance in numpy float32, the arithmetic scikit-learn uses (the batched
+    # reductions over axis 1 add the rows in the same order as the per-problem ones over axis 0).
+    x_np = x.detach().cpu().numpy()
+    mean_np = x_np.mean(axis=1, keepdims=True)
+    mean = torch.as_tensor(mean_np, device=x.device)
+    xc = torch.as_tensor(x_np - mean_np, device=x.device)
+    abs_tol = torch.as_tensor(np.var(x_np, axis=1).mean(-1) * tol, device=x.device)  # [B]
     seeds = np.stack([initial_indices(S, k, rs, init) for _ in range(B)])
     idx = torch.as_tensor(seeds, device=x.device, dtype=torch.long)
     centers = xc.gather(1, idx.unsqueeze(-1).expand(-1, -1, D)).clone()      # [B,K,D]

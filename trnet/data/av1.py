@@ -25,8 +25,8 @@ import gzip
 import operator
 import os
 import re
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Iterable
 
 import numpy as np
 

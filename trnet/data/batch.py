@@ -8,7 +8,7 @@ origins, map points) is in that frame; ``offsets`` recovers the source coordinat
 
 from __future__ import annotations
 
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 import torch

@@ -75,9 +75,9 @@ class CityMap:
         self.city = city
         self.spacing = float(spacing)
         stats = stats or {}
-        self.num_nodes = int(len(node_xy))
+        self.num_nodes = len(node_xy)
         self.num_directed_edges = int(stats.get("directed", len(edges)))
-        self.num_segments = int(len(edges))
+        self.num_segments = len(edges)
         self.num_two_way = int(stats.get("two_way", 0))
         self.num_self_loops = int(stats.get("self_loops", 0))
         chains = _chains(len(node_xy), edges)
@@ -106,7 +106,7 @@ class CityMap:
 
     @property
     def num_points(self) -> int:
-        return int(len(self._points))
+        return len(self._points)
 
     def crop(self, center: np.ndarray | tuple[float, float], radius: float = DEFAULT_RADIUS,
              ) -> tuple[list[np.ndarray], np.ndarray]:
@@ -118,10 +118,10 @@ class CityMap:
         if radius <= 0:
             raise ValueError(f"CityMap.crop(radius): expected > 0, got {radius}")
         ox, oy = self._origin
-        i0 = max(int(math.floor((cx - radius - ox) / self._cell)), 0)
-        i1 = min(int(math.floor((cx + radius - ox) / self._cell)), self._nx - 1)
-        j0 = max(int(math.floor((cy - radius - oy) / self._cell)), 0)
-        j1 = min(int(math.floor((cy + radius - oy) / self._cell)), self._ny - 1)
+        i0 = max(math.floor((cx - radius - ox) / self._cell), 0)
+        i1 = min(math.floor((cx + radius - ox) / self._cell), self._nx - 1)
+        j0 = max(math.floor((cy - radius - oy) / self._cell), 0)
+        j1 = min(math.floor((cy + radius - oy) / self._cell), self._ny - 1)
         empty = ([], np.zeros(0, np.int64))
         if i0 > i1 or j0 > j1 or len(self._keys) == 0:
             return empty
@@ -247,7 +247,7 @@ class NavMap:
             raise ValueError(f"NavMap(spacing): expected > 0, got {spacing}")
 
     @classmethod
-    def load(cls, root: str | os.PathLike, spacing: float = DEFAULT_SPACING) -> "NavMap":
+    def load(cls, root: str | os.PathLike, spacing: float = DEFAULT_SPACING) -> NavMap:
         return cls(root, spacing)
 
     @property

@@ -3,18 +3,22 @@ containers, nothing else.
 
 ``pickle`` runs code: every global a pickle names is imported and may be called. This unpickler
 resolves only the globals on an allow-list (what numpy needs to rebuild arrays, dtypes and
-scalars, plus plain builtin types and ``collections`` containers); any other global raises
+scalars, plain builtin types, ``collections`` containers, and ``_codecs.encode``, which
+protocol-2 pickles use to spell bytes); any other global raises
 :class:`ForbiddenGlobalError` *before* it is imported or called. Persistent ids are refused too.
 """
 
 from __future__ import annotations
 
+import _compat_pickle
+import codecs
 import collections
 import io
 import os
 import pickle
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 
@@ -54,6 +58,8 @@ ALLOWED: dict[tuple[str, str], Callable[[], Any]] = {
     ("numpy", "dtype"): lambda: np.dtype,
     **{(f"{root}.{k.split('.')[0]}", k.split(".")[1]): v
        for root in ("numpy.core", "numpy._core") for k, v in _NUMPY_CORE.items()},
+    # protocol 0-2 pickles spell bytes as _codecs.encode(str, "latin1")
+    ("_codecs", "encode"): lambda: codecs.encode,
     ("collections", "defaultdict"): lambda: collections.defaultdict,
     ("collections", "OrderedDict"): lambda: collections.OrderedDict,
     ("collections", "deque"): lambda: collections.deque,
@@ -76,6 +82,11 @@ class SafeUnpickler(pickle.Unpickler):
         self.source = source
 
     def find_class(self, module: str, name: str) -> Any:
+        # Python 2 names (protocol <= 2), as the stock unpickler maps them with fix_imports
+        if (module, name) in _compat_pickle.NAME_MAPPING:
+            module, name = _compat_pickle.NAME_MAPPING[(module, name)]
+        elif module in _compat_pickle.IMPORT_MAPPING:
+            module = _compat_pickle.IMPORT_MAPPING[module]
         resolve = ALLOWED.get((module, name))
         if resolve is None:
             raise ForbiddenGlobalError(module, name, self.source)

@@ -115,7 +115,7 @@ class Batch:
     def num_agents(self) -> int:
         return int(self.history.shape[1])
 
-    def to(self, device: torch.device | str) -> "Batch":
+    def to(self, device: torch.device | str) -> Batch:
         """Move every tensor (and the map) to ``device``; lists and windows are shared."""
         changes: dict[str, object] = {}
         for f in dataclasses.fields(self):
@@ -147,7 +147,7 @@ class SkipReport:
     def skipped(self) -> int:
         return int(sum(self.counts.values()))
 
-    def merge(self, other: "SkipReport") -> "SkipReport":
+    def merge(self, other: SkipReport) -> SkipReport:
         self.kept += other.kept
         self.counts.update(other.counts)
         for reason, names in other.names.items():
@@ -159,7 +159,7 @@ class SkipReport:
                 "names": {k: list(v) for k, v in self.names.items()}}
 
     @classmethod
-    def coerce(cls, report: object) -> "SkipReport":
+    def coerce(cls, report: object) -> SkipReport:
         """Accept a :class:`SkipReport`, its ``to_dict()`` form, or any object with ``kept`` /
         ``counts`` / ``names`` attributes (reports written by other readers)."""
         if isinstance(report, cls):

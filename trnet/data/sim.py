@@ -40,14 +40,16 @@ from __future__ import annotations
 import math
 import os
 import time
+import warnings
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
 from trnet import point_types
-from trnet.data.scene import Scene
+from trnet.data.scene import Scene, SkipReport
 
 DT = 0.1  # seconds per recorded step
 LaneIndex = tuple[str, str, int]
@@ -90,7 +92,7 @@ TRAFFIC: dict[str, Traffic] = {
         entry_rate=0.15,
         speed=(8.0, 1.0),
         min_gap=15.0,
-        config={"initial_vehicle_count": 10},
+        config={"initial_vehicle_count": 10, "neighbour_vehicles_connected_lanes": True},
     ),
     "roundabout": Traffic(
         env_id="roundabout-v0",
@@ -107,6 +109,8 @@ TRAFFIC: dict[str, Traffic] = {
         min_gap=12.0,
         give_way=(("ses", "se"), ("ees", "ee"), ("nes", "ne"), ("wes", "we")),
         priority=_RING,
+        # followers see leaders on the next/previous lane segment: halves rear-end crashes
+        config={"neighbour_vehicles_connected_lanes": True},
     ),
     "merge": Traffic(
         env_id="merge-v0",
@@ -251,7 +255,7 @@ class _Episode:
             self.road.vehicles.remove(v)
 
     def give_way(self) -> None:
-        """Slow vehicles near the end of a give-way road so they can stop 2 m before it while a
+        """Slow vehicles near the end of a give-way road so they can stop 5 m before it while a
         priority vehicle is within ``4 m + 2.5 s`` of the merge point and heading to it (or
         within 6 m of it); highway-env's IDM has no notion of right of way at a roundabout."""
         rule = self.traffic
@@ -278,7 +282,7 @@ class _Episode:
             if not hasattr(v, "_trnet_speed"):
                 v._trnet_speed = v.target_speed
             if busy and remaining < 35.0:
-                v.target_speed = math.sqrt(2.0 * 3.0 * max(remaining - 2.0, 0.0))
+                v.target_speed = math.sqrt(2.0 * 3.0 * max(remaining - 5.0, 0.0))
             else:
                 v.target_speed = v._trnet_speed
 
@@ -375,7 +379,9 @@ def make_env(name: str, substeps: int = 1) -> Any:
     gym = _require_highway_env()
     freq = 10 * substeps
     cfg = {"simulation_frequency": freq, "policy_frequency": 10, **TRAFFIC[name].config}
-    return gym.make(TRAFFIC[name].env_id, config=cfg)
+    with warnings.catch_warnings():  # "roundabout-v0 is out of date": v0 is the one we want
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return gym.make(TRAFFIC[name].env_id, config=cfg)
 
 
 def simulate_episode(
@@ -515,8 +521,37 @@ def generate(
     return out
 
 
-def load_sim_dir(path: str | Path) -> tuple[list[Scene], Any]:
-    """Read a dataset written by ``trnet data sim`` (the :mod:`trnet.data.store` format)."""
+def load_sim_dir(
+    path: str | Path,
+    past: int | None = None,
+    future: int | None = None,
+    limit: int | None = None,
+) -> tuple[list[Scene], SkipReport]:
+    """Read a dataset written by ``trnet data sim`` (the :mod:`trnet.data.store` format).
+
+    With ``past`` / ``future``, every scene is cut to that window around its current step
+    (:func:`trnet.data.batch.cut_window`); scenes with fewer recorded past or future steps are
+    left out and counted as ``window_too_short``. Scenes that are not from highway-env are
+    counted as ``not_sim``.
+    """
+    from trnet.data.batch import cut_window
     from trnet.data.store import load_scenes_dir
 
-    return load_scenes_dir(path)
+    loaded = load_scenes_dir(path)
+    stored = loaded[0] if isinstance(loaded, tuple) else loaded  # (scenes, report) or scenes
+    report = SkipReport()
+    out: list[Scene] = []
+    for scene in stored[:limit]:
+        if scene.meta.get("source") != "highway-env":
+            report.add("not_sim", scene.scene_id)
+            continue
+        have_past = scene.current_index + 1
+        have_future = scene.num_steps - have_past
+        if (past is not None and past > have_past) or (future is not None and future > have_future):
+            report.add("window_too_short", scene.scene_id)
+            continue
+        if past is not None or future is not None:
+            scene = cut_window(scene, past or have_past, have_future if future is None else future)
+        out.append(scene)
+    report.kept = len(out)
+    return out, report

@@ -9,7 +9,8 @@ from __future__ import annotations
 
 import importlib
 import inspect
-from typing import Any, Callable, Sequence
+from collections.abc import Callable, Sequence
+from typing import Any
 
 from trnet.data.av1 import natural_key
 from trnet.data.scene import Scene, SkipReport
@@ -89,10 +90,10 @@ def load_scenes(spec: str, map_spec: str | None = None, past: int = 20, future: 
         from trnet.data.store import load_scenes_dir
         if options:
             raise TypeError(f"scenes:DIR takes no reader options, got {sorted(options)}")
-        scenes = load_scenes_dir(path)
+        scenes, report = load_scenes_dir(path)
         if limit is not None:
             scenes = scenes[:limit]
-        report = SkipReport(kept=len(scenes))
+            report.kept = len(scenes)
         return scenes, report
     module, func = {"av2": ("trnet.data.av2", "read_av2_dir"),
                     "sim": ("trnet.data.sim", "load_sim_dir")}[kind]

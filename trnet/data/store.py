@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
-from trnet.data.scene import Scene
+from trnet.data.scene import Scene, SkipReport
 
 FORMAT = "trnet-scenes"
 VERSION = 1
@@ -150,8 +150,12 @@ def save_scenes(scenes: list[Scene], directory: str | os.PathLike, scenes_per_sh
     return d / INDEX
 
 
-def load_scenes_dir(directory: str | os.PathLike) -> list[Scene]:
-    """Read a dataset written by :func:`save_scenes`."""
+def load_scenes_dir(directory: str | os.PathLike) -> tuple[list[Scene], SkipReport]:
+    """Read a dataset written by :func:`save_scenes`.
+
+    Returns ``(scenes, report)`` like every reader; nothing is ever skipped here, so the report
+    only counts the scenes (``report.kept``).
+    """
     d = Path(directory)
     path = d / INDEX
     if not path.is_file():
@@ -189,4 +193,4 @@ def load_scenes_dir(directory: str | os.PathLike) -> list[Scene]:
     if len(out) != index.get("num_scenes", len(out)):
         raise ValueError(f"load_scenes_dir {path}: expected {index['num_scenes']} scenes, found "
                          f"{len(out)}")
-    return out
+    return out, SkipReport(kept=len(out))

@@ -1,0 +1,186 @@
+"""``trnet bench``: speed and memory of tube pooling and of TRNet, as ratios against baselines
+measured in the same run. Not a test: numbers go to ``docs/results.md``."""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Callable
+
+import torch
+
+from trnet.ops import tube_mask
+from trnet.types import Proposals, SceneContext
+
+
+# --------------------------------------------------------------------------------------------
+# Measurement helpers
+# --------------------------------------------------------------------------------------------
+def _rss_kib(field: str) -> int:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith(field + ":"):
+            return int(line.split()[1])
+    return -1
+
+
+def peak_extra_memory(fn: Callable[[], object]) -> tuple[object, float]:
+    """Run ``fn`` and return (result, peak extra resident memory in MiB) on Linux: resets the
+    process's peak RSS (``/proc/self/clear_refs``), then reads ``VmHWM - VmRSS(before)``."""
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        before = _rss_kib("VmRSS")
+        out = fn()
+        peak = _rss_kib("VmHWM")
+        return out, max(0.0, (peak - before) / 1024)
+    except OSError:
+        return fn(), float("nan")
+
+
+def timeit(fn: Callable[[], object], repeat: int = 3, min_time: float = 0.0) -> float:
+    """Best-of-``repeat`` wall time in seconds (one warm-up call first)."""
+    fn()
+    best = math.inf
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
+# --------------------------------------------------------------------------------------------
+# Inputs
+# --------------------------------------------------------------------------------------------
+def av_like_proposals(B: int, N: int, M: int, F: int, D: int = 128, seed: int = 0,
+                      extent: float = 100.0) -> Proposals:
+    """Agents spread over ``extent`` metres, speeds up to 15 m/s at 10 Hz, curving modes."""
+    g = torch.Generator().manual_seed(seed)
+    origins = (torch.rand(B, N, 2, generator=g) - 0.5) * extent
+    headings = (torch.rand(B, N, generator=g) * 2 - 1) * math.pi
+    speed = torch.rand(B, N, 1, 1, generator=g) * 1.5  # metres per 0.1 s step
+    turn = (torch.rand(B, N, M, 1, generator=g) - 0.5) * 0.06
+    t = torch.arange(1, F + 1).float()
+    ang = headings[..., None, None] + turn * t
+    step = torch.stack([ang.cos(), ang.sin()], -1) * speed[..., None]
+    traj = origins[:, :, None, None] + step.cumsum(3)
+    scores = torch.softmax(torch.randn(B, N, M, generator=g), -1)
+    return Proposals(traj, scores, torch.randn(B, N, M, D, generator=g), origins, headings)
+
+
+def random_scene(B: int, L: int, seed: int = 1, extent: float = 200.0) -> SceneContext:
+    g = torch.Generator().manual_seed(seed)
+    pts = (torch.rand(B, L, 2, generator=g) - 0.5) * extent
+    return SceneContext(pts, torch.randint(0, 5, (B, L), generator=g),
+                        torch.ones(B, L, dtype=torch.bool))
+
+
+def naive_tube_loop(traj: torch.Tensor, points: torch.Tensor, radius: float) -> torch.Tensor:
+    """Algorithm 1 as a per-waypoint loop: for every proposal and waypoint, the distances to all
+    points (vectorised over L only), OR-ed into the mask. ``[B,N,M,F,2]``, ``[B,L,2]``."""
+    B, N, M, F, _ = traj.shape
+    out = torch.zeros(B, N, M, points.shape[1], dtype=torch.bool)
+    for b in range(B):
+        pts = points[b]
+        for n in range(N):
+            for m in range(M):
+                row = out[b, n, m]
+                for f in range(F):
+                    row |= (pts - traj[b, n, m, f]).norm(dim=-1) < radius
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Benchmarks
+# --------------------------------------------------------------------------------------------
+def bench_tube(sizes=(1_000, 10_000, 100_000), B=8, N=32, M=6, F=30, radius=20.0,
+               loop_rows_cap: int = 2_000_000, log=print) -> list[dict]:
+    """Tube pooling against the naive loop. The loop's time is measured on all ``B*N*M``
+    proposal rows while ``rows * L`` stays under ``loop_rows_cap`` (in units of 1k), and
+    otherwise on the first agents only and scaled by the row count (it is linear in rows;
+    the table says so)."""
+    p = av_like_proposals(B, N, M, F)
+    rows = []
+    prev = None
+    for L in sizes:
+        s = random_scene(B, L)
+        pts = s.points
+        mask, mem = peak_extra_memory(lambda: tube_mask(p.trajectories, pts[:, None], radius))
+        t_vec = timeit(lambda: tube_mask(p.trajectories, pts[:, None], radius), repeat=3)
+        n_sub = N
+        while n_sub > 1 and B * n_sub * M * L > loop_rows_cap * 1000:
+            n_sub //= 2
+        sub = p.trajectories[:, :n_sub]
+        t0 = time.perf_counter()
+        ref = naive_tube_loop(sub, pts, radius)
+        t_loop = (time.perf_counter() - t0) * (N / n_sub)
+        assert torch.equal(ref, mask[:, :n_sub]), "tube_mask disagrees with the naive loop"
+        row = {"L": L, "vectorised_s": t_vec, "loop_s": t_loop, "speedup": t_loop / t_vec,
+               "peak_extra_MiB": mem, "loop_rows_measured": B * n_sub * M,
+               "fraction_in_tube": float(mask.float().mean()),
+               "time_growth_vs_prev": (t_vec / prev) if prev else None}
+        prev = t_vec
+        rows.append(row)
+        log(f"  tube L={L:>7}: vectorised {t_vec * 1e3:8.1f} ms | loop {t_loop:8.2f} s"
+            f"{'' if n_sub == N else ' (extrapolated from %d agents)' % n_sub} | speedup "
+            f"{row['speedup']:7.1f}x | peak extra {mem:7.1f} MiB | in-tube "
+            f"{row['fraction_in_tube']:.3f}")
+    return rows
+
+
+def bench_trnet(B=32, N=40, L=3000, M=6, F=30, D=128, targets="one", log=print) -> dict:
+    """TRNet forward and forward+backward throughput (scenes/s) at AV1-like sizes."""
+    from trnet import TRNet, TRNetConfig
+
+    p = av_like_proposals(B, N, M, F, D)
+    if targets == "one":
+        tm = torch.zeros(B, N, dtype=torch.bool)
+        tm[:, 0] = True
+        p = p.replace(target_mask=tm)
+    s = random_scene(B, L)
+    torch.manual_seed(0)
+    model = TRNet(TRNetConfig(feature_dim=D, num_modes=M, horizon=F))
+    future = p.trajectories[:, :, 0] + 0.5
+
+    def fwd():
+        with torch.no_grad():
+            model.eval()
+            return model(p, s)
+
+    def fwd_bwd():
+        model.train()
+        model.zero_grad(set_to_none=True)
+        model.loss(model(p, s), future)["total"].backward()
+
+    t_f = timeit(fwd, repeat=3)
+    t_fb = timeit(fwd_bwd, repeat=3)
+    out = {"B": B, "N": N, "L": L, "M": M, "F": F, "targets": targets,
+           "forward_s": t_f, "forward_backward_s": t_fb,
+           "forward_scenes_per_s": B / t_f, "train_scenes_per_s": B / t_fb,
+           "backward_over_forward": t_fb / t_f}
+    log(f"  TRNet B={B} N={N} L={L} targets={targets}: forward {t_f * 1e3:7.1f} ms "
+        f"({B / t_f:6.1f} scenes/s) | fwd+bwd {t_fb * 1e3:7.1f} ms ({B / t_fb:6.1f} scenes/s) | "
+        f"ratio {t_fb / t_f:.2f}x")
+    return out
+
+
+def run(quick: bool = False, json_path: str | None = None, hivt: bool = False, log=print) -> dict:
+    torch.manual_seed(0)
+    log(f"trnet bench (torch {torch.__version__}, {torch.get_num_threads()} threads)")
+    results: dict = {"threads": torch.get_num_threads(), "torch": torch.__version__}
+    log("1. Tube pooling, B=8 N=32 M=6 F=30 tau=20 m, points uniform over 200 m x 200 m")
+    results["tube"] = bench_tube(sizes=(1_000, 10_000) if quick else (1_000, 10_000, 100_000),
+                                 log=log)
+    log("2. TRNet forward/backward, AV1-like sizes")
+    results["trnet"] = [bench_trnet(targets="one", log=log)]
+    if not quick:
+        results["trnet"].append(bench_trnet(targets="all", log=log))
+    if hivt:
+        log("3. HiVT-64 alone vs TwoStage(HiVT-64), batch 32 Argoverse-sized scenes")
+        from trnet.adapters.hivt import bench as hivt_bench  # type: ignore[attr-defined]
+
+        results["hivt"] = hivt_bench.run(log=log)
+    if json_path:
+        Path(json_path).write_text(json.dumps(results, indent=2))
+        log(f"wrote {json_path}")
+    return results

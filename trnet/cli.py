@@ -1,0 +1,260 @@
+"""``trnet``: the command line.
+
+    trnet demo [--train]                      the main job on the bundled simulated scenes
+    trnet data sim --scenes N --out DIR       simulate a dataset (needs trnet[sim])
+    trnet train --first-stage baseline --data SPEC --out DIR
+    trnet cache --adapter NAME --weights DIR --data SPEC --out CACHE
+    trnet train --cache CACHE --out DIR       a TRNet head on frozen, cached proposals
+    trnet eval --adapter NAME --weights DIR --data SPEC [--map SPEC] --json OUT.json
+    trnet eval --cache CACHE --head DIR --json OUT.json
+    trnet bench [--quick]
+
+Data specs: ``av1:DIR``, ``av2:DIR``, ``scenarionet:DIR``, ``sim:DIR``, ``scenes:DIR``; map spec
+``navmap:MAPDIR``. ``--split`` picks ``train``, ``heldout`` or ``all`` scenes: Argoverse 1 uses
+its first 2,400 sequences (by id) for training and the last 500 as held out; other sources use
+the first ``--train-fraction`` of scenes in id order.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Sequence
+
+
+def _add_data_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--data", required=required, help="data spec, e.g. av1:DIR or sim:DIR")
+    p.add_argument("--map", default=None, help="map spec for AV1, e.g. navmap:MAPDIR")
+    p.add_argument("--split", default="all", choices=("train", "heldout", "all"))
+    p.add_argument("--train-fraction", type=float, default=0.8)
+    p.add_argument("--limit", type=int, default=None, help="use at most this many scenes")
+    p.add_argument("--past", type=int, default=None)
+    p.add_argument("--future", type=int, default=None)
+
+
+def _add_train_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--epochs", type=int, default=64)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--weight-decay", type=float, default=1e-4)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-resume", action="store_true", help="ignore an existing train state")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="trnet", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p = sub.add_parser("demo", help="refine the bundled simulated scenes and draw a picture")
+    p.add_argument("--train", action="store_true", help="retrain both stages from scratch")
+    p.add_argument("--out", default="trnet-demo", help="output folder (PNG, JSON, weights)")
+    p.add_argument("--epochs", type=int, default=None, help="with --train: epochs per stage")
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("train", help="train the built-in first stage, or a TRNet head on a cache")
+    p.add_argument("--cache", default=None, help="train a head on this proposal cache")
+    p.add_argument("--first-stage", default=None, choices=("baseline",),
+                   help="train the built-in first stage on --data")
+    p.add_argument("--out", required=True)
+    _add_data_args(p, required=False)
+    _add_train_args(p)
+    p.add_argument("--no-tqsa", action="store_true")
+    p.add_argument("--no-pia", action="store_true")
+    p.add_argument("--head-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="any TRNetConfig field, e.g. tube_radius=30 (JSON value)")
+    p.add_argument("--val-fraction", type=float, default=0.0,
+                   help="hold out this fraction of the cache (its last scenes) for per-epoch "
+                        "validation")
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("cache", help="run a frozen first stage once and cache its proposals")
+    p.add_argument("--adapter", default="baseline")
+    p.add_argument("--weights", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--batch-size", type=int, default=32)
+    _add_data_args(p)
+    p.set_defaults(func=cmd_cache)
+
+    p = sub.add_parser("eval", help="first stage vs refined metrics")
+    p.add_argument("--adapter", default=None)
+    p.add_argument("--weights", default=None)
+    p.add_argument("--cache", default=None)
+    p.add_argument("--head", default=None, help="with --cache: a folder from save_pretrained")
+    p.add_argument("--json", default=None, help="write the result here")
+    p.add_argument("--convention", default="argoverse", choices=("argoverse", "nuscenes"))
+    p.add_argument("--k", type=int, action="append", default=None,
+                   help="top-k (repeatable; the first is the headline). Default 6 and 1")
+    p.add_argument("--batch-size", type=int, default=32)
+    _add_data_args(p, required=False)
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("bench", help="speed and memory, as ratios against baselines")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--json", default=None)
+    p.add_argument("--hivt", action="store_true", help="also HiVT-64 alone vs TwoStage(HiVT-64)")
+    p.set_defaults(func=cmd_bench)
+
+    try:
+        from trnet.data.cli import add_data_parser
+    except ImportError:  # pragma: no cover - the data CLI ships with trnet
+        add_data_parser = None
+    if add_data_parser is not None:
+        add_data_parser(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, FileNotFoundError, ImportError) as e:
+        print(f"trnet {args.command}: error: {e}", file=sys.stderr)
+        return 2
+
+
+# --------------------------------------------------------------------------------------------
+# Commands
+# --------------------------------------------------------------------------------------------
+def load_split(args: argparse.Namespace, past: int, future: int):  # type: ignore[no-untyped-def]
+    """Scenes of ``args.data`` for ``args.split``, with the skip report printed."""
+    from trnet.data.sources import AV1_SPLIT, load_scenes, parse_spec, split_scenes
+
+    kind, _ = parse_spec(args.data)
+    scenes, report = load_scenes(args.data, args.map, past=past, future=future)
+    print(f"{args.data}: {report.summary() if hasattr(report, 'summary') else report}",
+          file=sys.stderr)
+    scenes = sorted(scenes, key=lambda s: s.scene_id)
+    if args.split != "all":
+        if kind == "av1" and len(scenes) == sum(AV1_SPLIT):
+            n_train = AV1_SPLIT[0]
+        else:
+            n_train = int(round(len(scenes) * args.train_fraction))
+        train, held = split_scenes(scenes, n_train)
+        scenes = train if args.split == "train" else held
+    if args.limit:
+        scenes = scenes[: args.limit]
+    if not scenes:
+        raise ValueError(f"--data {args.data} --split {args.split}: no scene left")
+    return scenes
+
+
+def _train_cfg(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from trnet.train import TrainConfig
+
+    return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
+                       weight_decay=args.weight_decay, seed=args.seed)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from trnet import jobs
+    from trnet.train import init_distributed
+
+    init_distributed()
+    if bool(args.cache) == bool(args.first_stage):
+        raise ValueError("trnet train: expected exactly one of --cache CACHE (a TRNet head) or "
+                         "--first-stage baseline --data SPEC")
+    tcfg = _train_cfg(args)
+    if args.cache:
+        from trnet.cache import ProposalCache
+
+        cache = ProposalCache(args.cache)
+        overrides = {"use_tqsa": not args.no_tqsa, "use_pia": not args.no_pia}
+        for kv in args.head_option:
+            k, _, v = kv.partition("=")
+            overrides[k] = json.loads(v)
+        hcfg = jobs.head_config_for(cache, **overrides)
+        n = len(cache)
+        n_val = int(round(n * args.val_fraction))
+        idx = list(range(n - n_val))
+        jobs.train_head(cache, args.out, hcfg, tcfg, indices=idx,
+                        val_indices=list(range(n - n_val, n)) or None,
+                        resume=not args.no_resume)
+        print(f"wrote {Path(args.out) / 'trnet'}")
+        return 0
+    if not args.data:
+        raise ValueError("trnet train --first-stage: --data SPEC is required")
+    from trnet.baseline import BaselineConfig
+
+    bcfg = BaselineConfig(past=args.past or 20, horizon=args.future or 30,
+                          use_map=args.map is not None or not args.data.startswith("av1"))
+    scenes = load_split(args, bcfg.past, bcfg.horizon)
+    jobs.train_baseline(scenes, args.out, bcfg, tcfg, resume=not args.no_resume)
+    jobs.write_weights_info(args.out, {"adapter": "baseline", "past": bcfg.past,
+                                       "future": bcfg.horizon,
+                                       "map": args.map.split(":")[0] if args.map else None,
+                                       "data": args.data, "split": args.split})
+    print(f"wrote {Path(args.out) / 'first_stage'}")
+    return 0
+
+
+def _first_stage(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    from trnet import jobs
+
+    info = jobs.read_weights_info(args.weights)
+    adapter = args.adapter or info.get("adapter", "baseline")
+    if info.get("adapter") and adapter != info["adapter"]:
+        raise ValueError(f"--adapter {adapter}: the weights in {args.weights} are for "
+                         f"{info['adapter']!r}")
+    jobs.check_map_requirement(info, args.map, args.weights)
+    return info, jobs.load_first_stage(adapter, Path(args.weights) / "first_stage")
+
+
+def cmd_cache(args: argparse.Namespace) -> int:
+    from trnet import jobs
+
+    info, first = _first_stage(args)
+    scenes = load_split(args, info.get("past", 20), info.get("future", 30))
+    jobs.build_cache(first, scenes, args.out, batch_size=args.batch_size,
+                     meta={"adapter": args.adapter, "weights": str(args.weights),
+                           "data": args.data, "map": args.map, "split": args.split})
+    print(f"wrote {args.out} ({len(scenes)} scenes)")
+    return 0
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    from trnet import jobs
+    from trnet.model import TRNet
+
+    ks = tuple(args.k or (6, 1))
+    if args.cache:
+        from trnet.cache import ProposalCache
+
+        cache = ProposalCache(args.cache)
+        head = TRNet.from_pretrained(args.head) if args.head else None
+        result = jobs.evaluate_cache(head, cache, convention=args.convention, ks=ks)
+    else:
+        if not (args.weights and args.data):
+            raise ValueError("trnet eval: expected --weights DIR --data SPEC, or --cache CACHE "
+                             "--head DIR")
+        info, first = _first_stage(args)
+        head = TRNet.from_pretrained(Path(args.weights) / "trnet")
+        scenes = load_split(args, info.get("past", 20), info.get("future", 30))
+        result = jobs.evaluate_two_stage(first, head, scenes, convention=args.convention, ks=ks,
+                                         batch_size=args.batch_size)
+    print(jobs.format_table(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
+        print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_bench(args: argparse.Namespace) -> int:
+    from trnet import bench
+
+    bench.run(quick=args.quick, json_path=args.json, hivt=args.hivt)
+    return 0
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from trnet import demo
+
+    demo.run(out_dir=args.out, train=args.train, epochs=args.epochs)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,273 @@
+"""The pipeline as functions: train a first stage, cache its proposals, train a head, evaluate.
+
+The CLI (:mod:`trnet.cli`), the demo and the examples are thin layers over these.
+
+Weights folder layout (what ``--weights DIR`` means everywhere)::
+
+    DIR/weights.json     {"adapter": "baseline"|"hivt"|"pgp", "past", "future", "map", ...}
+    DIR/first_stage/     the first stage's own safetensors + JSON config
+    DIR/trnet/           trnet.safetensors + trnet_config.json (TRNet.save_pretrained)
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+from pathlib import Path
+from typing import Any, Callable, Iterator, Sequence
+
+import torch
+from torch import nn
+
+from trnet.baseline import BaselineAdapter, BaselineConfig, BaselinePredictor
+from trnet.cache import CachedBatch, ProposalCache, cache_first_stage
+from trnet.checkpoint import atomic_write_text
+from trnet.config import TRNetConfig
+from trnet.data.batch import collate
+from trnet.data.scene import Scene
+from trnet.metrics import ForecastMetrics
+from trnet.model import TRNet
+from trnet.train import TrainConfig, epoch_indices, fit
+
+WEIGHTS_JSON = "weights.json"
+
+
+# --------------------------------------------------------------------------------------------
+# First stages by name
+# --------------------------------------------------------------------------------------------
+class FirstStage:
+    """A loaded first stage: the module, its adapter, and how to batch scenes for it."""
+
+    def __init__(self, predictor: nn.Module, adapter: Any,
+                 make_batch: Callable[[Sequence[Scene]], Any]) -> None:
+        self.predictor, self.adapter, self.make_batch = predictor, adapter, make_batch
+
+
+def baseline_first_stage(directory: str | Path | None = None, predictor: nn.Module | None = None,
+                         past: int = 20, future: int = 30, max_agents: int = 64) -> FirstStage:
+    pred = predictor if predictor is not None else BaselinePredictor.load(directory)  # type: ignore
+    c = pred.config  # type: ignore[attr-defined]
+    return FirstStage(pred, BaselineAdapter(),
+                      lambda scenes: collate(scenes, c.past, c.horizon, max_agents=max_agents))
+
+
+FIRST_STAGES = {
+    "baseline": ("trnet.jobs", "baseline_first_stage"),
+    "hivt": ("trnet.adapters.hivt", "load_first_stage"),
+    "pgp": ("trnet.adapters.pgp", "load_first_stage"),
+}
+
+
+def load_first_stage(name: str, directory: str | Path) -> FirstStage:
+    if name not in FIRST_STAGES:
+        raise ValueError(f"--adapter: expected one of {sorted(FIRST_STAGES)}, got {name!r}")
+    module, fn = FIRST_STAGES[name]
+    try:
+        loader = getattr(importlib.import_module(module), fn)
+    except (ImportError, AttributeError) as e:
+        raise ImportError(f"--adapter {name}: {module}.{fn} is not available ({e})") from e
+    return loader(directory)
+
+
+def read_weights_info(directory: str | Path) -> dict:
+    path = Path(directory) / WEIGHTS_JSON
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: not a trnet weights folder (expected {WEIGHTS_JSON}, "
+                                "first_stage/ and trnet/)")
+    return json.loads(path.read_text())
+
+
+def write_weights_info(directory: str | Path, info: dict) -> None:
+    atomic_write_text(Path(directory) / WEIGHTS_JSON, json.dumps(info, indent=2) + "\n")
+
+
+def check_map_requirement(info: dict, map_spec: str | None, weights: str | Path) -> None:
+    """A weights folder trained with a map needs that map at evaluation time."""
+    need = info.get("map")
+    if need and not map_spec:
+        raise ValueError(f"{Path(weights) / WEIGHTS_JSON}: these weights were trained with a "
+                         f"{need} map; pass --map {need}:MAPDIR (the Python API: map_spec=...)")
+    if not need and map_spec:
+        raise ValueError(f"{Path(weights) / WEIGHTS_JSON}: these weights were trained without a "
+                         f"map; drop --map {map_spec}")
+
+
+# --------------------------------------------------------------------------------------------
+# Batching scenes
+# --------------------------------------------------------------------------------------------
+def chunks(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
+    for k in range(0, len(items), size):
+        yield items[k:k + size]
+
+
+def scene_batches(scenes: Sequence[Scene], make_batch: Callable[[Sequence[Scene]], Any],
+                  batch_size: int, indices: Sequence[int] | None = None) -> Iterator[Any]:
+    idx = list(range(len(scenes))) if indices is None else list(indices)
+    for part in chunks(idx, batch_size):
+        yield make_batch([scenes[i] for i in part])
+
+
+# --------------------------------------------------------------------------------------------
+# Jobs
+# --------------------------------------------------------------------------------------------
+def train_baseline(scenes: Sequence[Scene], out_dir: str | Path, bcfg: BaselineConfig,
+                   tcfg: TrainConfig, max_agents: int = 64, progress: bool = True,
+                   resume: bool = True) -> BaselinePredictor:
+    """Train the built-in predictor on ``scenes``; its weights go to ``out_dir/first_stage``."""
+    torch.manual_seed(tcfg.seed)
+    model = BaselinePredictor(bcfg)
+    out = Path(out_dir)
+
+    def batches(epoch: int, rank: int, world: int) -> Iterator[Any]:
+        order = epoch_indices(len(scenes), epoch, tcfg.seed, rank, world)
+        for part in chunks(order, tcfg.batch_size):
+            yield collate([scenes[i] for i in part], bcfg.past, bcfg.horizon,
+                          max_agents=max_agents)
+
+    def loss(m: nn.Module, batch: Any) -> dict:
+        return {"total": _unwrap(m).loss(m(batch), batch)}
+
+    steps = math.ceil(len(scenes) / tcfg.batch_size)
+    fit(model, loss, batches, steps, out / "first_stage_train", tcfg, progress=progress,
+        resume=resume, count=lambda b: b.batch_size)
+    model.eval().save(out / "first_stage")
+    return model
+
+
+def build_cache(first: FirstStage, scenes: Sequence[Scene], out_dir: str | Path,
+                batch_size: int = 32, meta: dict | None = None, progress: bool = True) -> Path:
+    """Run the frozen first stage once over ``scenes`` and write a proposal cache."""
+    first.predictor.eval()
+    targets = first.adapter.targets
+    return cache_first_stage(lambda b: first.adapter(first.predictor, b), targets,
+                             scene_batches(scenes, first.make_batch, batch_size), out_dir,
+                             meta=meta, progress=progress)
+
+
+def head_config_for(cache: ProposalCache, **overrides: Any) -> TRNetConfig:
+    i = cache.index
+    return TRNetConfig(feature_dim=i["feature_dim"], num_modes=i["num_modes"],
+                       horizon=i["horizon"], **overrides)
+
+
+def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: TRNetConfig, tcfg: TrainConfig,
+               indices: Sequence[int] | None = None, progress: bool = True,
+               resume: bool = True, val_indices: Sequence[int] | None = None,
+               stop_after_epochs: int | None = None) -> TRNet:
+    """Train a TRNet head on cached proposals (the first stage never runs); the head goes to
+    ``out_dir/trnet``."""
+    torch.manual_seed(tcfg.seed)
+    head = TRNet(hcfg)
+    idx = list(range(len(cache))) if indices is None else list(indices)
+    out = Path(out_dir)
+
+    def batches(epoch: int, rank: int, world: int) -> Iterator[CachedBatch]:
+        order = [idx[i] for i in epoch_indices(len(idx), epoch, tcfg.seed, rank, world)]
+        return cache.batches(tcfg.batch_size, order)
+
+    def loss(m: nn.Module, b: CachedBatch) -> dict:
+        return _unwrap(m).loss(m(b.proposals, b.scene), b.future, b.future_mask)
+
+    def on_epoch_end(epoch: int, m: nn.Module) -> dict:
+        if not val_indices:
+            return {}
+        r = evaluate_cache(m, cache, val_indices, batch_size=64)
+        return {"val_minFDE": r["refined"]["minFDE"], "val_first_stage_minFDE":
+                r["first_stage"]["minFDE"]}
+
+    steps = math.ceil(len(idx) / tcfg.batch_size)
+    fit(head, loss, batches, steps, out / "trnet_train", tcfg, progress=progress, resume=resume,
+        on_epoch_end=on_epoch_end, count=lambda b: b.proposals.batch_size,
+        stop_after_epochs=stop_after_epochs)
+    head.eval().save_pretrained(out / "trnet")
+    return head
+
+
+def _unwrap(m: nn.Module) -> nn.Module:
+    return m.module if isinstance(m, nn.parallel.DistributedDataParallel) else m
+
+
+def _target_samples(traj: torch.Tensor, scores: torch.Tensor, future: torch.Tensor,
+                    future_mask: torch.Tensor, target_mask: torch.Tensor):  # type: ignore
+    use = target_mask & future_mask.any(-1)
+    return traj[use], scores[use], future[use], future_mask[use]
+
+
+def new_metrics(convention: str, ks: Sequence[int]) -> dict[int, ForecastMetrics]:
+    return {k: ForecastMetrics(k=k, convention=convention) for k in ks}
+
+
+def summarise(first: dict[int, ForecastMetrics], refined: dict[int, ForecastMetrics],
+              ks: Sequence[int], convention: str) -> dict:
+    def side(ms: dict[int, ForecastMetrics]) -> dict:
+        main = ms[ks[0]].compute()
+        out = {k: main[k] for k in ("minADE", "minFDE", "MR", "brier_minFDE")}
+        for k in ks[1:]:
+            r = ms[k].compute()
+            out[f"k={k}"] = {n: r[n] for n in ("minADE", "minFDE", "MR", "brier_minFDE")}
+        return out
+
+    n = first[ks[0]].compute()
+    return {"num_samples": int(n["num_samples"]), "num_skipped": int(n.get("num_skipped", 0)),
+            "k": ks[0], "convention": convention, "first_stage": side(first),
+            "refined": side(refined)}
+
+
+@torch.no_grad()
+def evaluate_cache(head: nn.Module | None, cache: ProposalCache,
+                   indices: Sequence[int] | None = None, convention: str = "argoverse",
+                   ks: Sequence[int] = (6, 1), batch_size: int = 64) -> dict:
+    """First stage vs refined metrics on the target agents of cached scenes."""
+    first, refined = new_metrics(convention, ks), new_metrics(convention, ks)
+    if head is not None:
+        head.eval()
+    for b in cache.batches(batch_size, indices):
+        p = b.proposals
+        _update(first, p.trajectories, p.scores, b.future, b.future_mask, p.target_mask)
+        if head is not None:
+            r = head(p, b.scene)
+            _update(refined, r.trajectories, r.scores, b.future, b.future_mask, p.target_mask)
+    return summarise(first, refined if head is not None else first, ks, convention)
+
+
+def _update(ms: dict[int, ForecastMetrics], traj, scores, future, fmask, tmask) -> None:  # type: ignore
+    t, s, f, m = _target_samples(traj, scores, future, fmask, tmask)
+    for metric in ms.values():
+        metric.update(t, s, f, m)
+
+
+@torch.no_grad()
+def evaluate_two_stage(first: FirstStage, head: TRNet, scenes: Sequence[Scene],
+                       convention: str = "argoverse", ks: Sequence[int] = (6, 1),
+                       batch_size: int = 32, progress: bool = True) -> dict:
+    """Run both stages on ``scenes`` (no cache) and compare them."""
+    from trnet.progress import progress_bar
+
+    fm, rm = new_metrics(convention, ks), new_metrics(convention, ks)
+    first.predictor.eval()
+    head.eval()
+    batches = scene_batches(scenes, first.make_batch, batch_size)
+    total = math.ceil(len(scenes) / batch_size)
+    for batch in progress_bar(batches, desc="evaluating", total=total, disable=not progress):
+        p, scene = first.adapter(first.predictor, batch)
+        fut, fmask = first.adapter.targets(batch)
+        r = head(p, scene)
+        _update(fm, p.trajectories, p.scores, fut, fmask, p.target_mask)
+        _update(rm, r.trajectories, r.scores, fut, fmask, p.target_mask)
+    return summarise(fm, rm, ks, convention)
+
+
+def format_table(result: dict) -> str:
+    """A before/after table of a result dict from the evaluators."""
+    ks = [result["k"]] + [int(k[2:]) for k in result["first_stage"] if k.startswith("k=")]
+    lines = [f"{result['num_samples']} samples, {result['convention']} convention",
+             f"{'metric':<16}{'first stage':>12}{'refined':>12}{'change':>10}"]
+    for k in ks:
+        f = result["first_stage"] if k == result["k"] else result["first_stage"][f"k={k}"]
+        r = result["refined"] if k == result["k"] else result["refined"][f"k={k}"]
+        for name in ("minADE", "minFDE", "MR", "brier_minFDE"):
+            a, b = f[name], r[name]
+            ch = f"{(b - a) / a * 100:+.1f}%" if a else "n/a"
+            lines.append(f"{name + str(k):<16}{a:>12.4f}{b:>12.4f}{ch:>10}")
+    return "\n".join(lines)

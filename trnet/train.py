@@ -1,0 +1,245 @@
+"""Training: the paper's recipe (AdamW, lr 5e-4, cosine decay, dropout 0.1), seeded, with an
+atomic checkpoint per epoch, resume, a JSON log per epoch, and DDP under ``torchrun``.
+
+One loop serves every job: a TRNet head on cached proposals, the built-in first stage on scenes,
+or a :class:`~trnet.TwoStage` end to end. A job is a module, a ``loss(module, batch) -> dict``
+and a ``batches(epoch, rank, world) -> iterable``.
+
+Multi-process: launch with ``torchrun --nproc_per_node=K -m trnet.cli train ...``. Each rank
+reads ``indices[rank::world]`` of the epoch's shuffled order (the same permutation everywhere, from
+the seed and the epoch), DDP averages the gradients (gloo on CPU, nccl on GPU), and rank 0 writes
+the checkpoints and logs.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import random
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from trnet.checkpoint import atomic_write_text, load_tensors, read_metadata, save_tensors
+from trnet.progress import progress_bar
+
+STATE_NAME = "train_state.safetensors"
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings (the paper: AdamW, 5e-4, cosine annealing, 64 epochs, batch 32)."""
+
+    epochs: int = 64
+    batch_size: int = 32
+    lr: float = 5e-4
+    weight_decay: float = 1e-4
+    warmup_steps: int = 0
+    grad_clip: float = 5.0
+    seed: int = 0
+    log_every: int = 0  # 0: only per epoch
+
+
+@dataclass
+class TrainResult:
+    epochs_done: int
+    history: list[dict] = field(default_factory=list)
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed % (2**32))
+    torch.manual_seed(seed)
+
+
+def cosine_schedule(total_steps: int, warmup: int = 0) -> Callable[[int], float]:
+    def f(step: int) -> float:
+        if warmup and step < warmup:
+            return (step + 1) / warmup
+        t = min(1.0, (step - warmup) / max(1, total_steps - warmup))
+        return 0.5 * (1 + math.cos(math.pi * t))
+
+    return f
+
+
+# --------------------------------------------------------------------------------------------
+# Distributed helpers
+# --------------------------------------------------------------------------------------------
+def dist_info() -> tuple[int, int]:
+    if dist.is_available() and dist.is_initialized():
+        return dist.get_rank(), dist.get_world_size()
+    return 0, 1
+
+
+def init_distributed() -> tuple[int, int, torch.device]:
+    """Initialise the process group when launched by ``torchrun`` (``WORLD_SIZE`` > 1)."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world > 1 and not dist.is_initialized():
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        dist.init_process_group(backend=backend)
+    rank, world = dist_info()
+    if torch.cuda.is_available():
+        local = int(os.environ.get("LOCAL_RANK", "0"))
+        torch.cuda.set_device(local)
+        return rank, world, torch.device("cuda", local)
+    return rank, world, torch.device("cpu")
+
+
+def epoch_indices(n: int, epoch: int, seed: int, rank: int, world: int,
+                  shuffle: bool = True) -> list[int]:
+    """This rank's share of epoch ``epoch``'s order. Every rank gets the same number of items
+    (the order is padded by wrapping around, like ``DistributedSampler``), so DDP ranks stay in
+    step."""
+    order = list(range(n))
+    if shuffle:
+        g = torch.Generator().manual_seed(seed * 1000003 + epoch)
+        order = torch.randperm(n, generator=g).tolist()
+    if world > 1:
+        per = -(-n // world)
+        order = (order * (1 + (per * world) // max(1, n)))[: per * world]
+        order = order[rank::world]
+    return order
+
+
+# --------------------------------------------------------------------------------------------
+# Checkpoint of the whole training state, in one atomic safetensors file
+# --------------------------------------------------------------------------------------------
+def save_train_state(path: Path, model: nn.Module, optimizer: torch.optim.Optimizer,
+                     scheduler: Any, epoch: int, step: int, extra: dict | None = None) -> None:
+    tensors = {f"model.{k}": v for k, v in model.state_dict().items()}
+    opt = optimizer.state_dict()
+    scalars: dict[str, Any] = {}
+    for idx, st in opt["state"].items():
+        for k, v in st.items():
+            if isinstance(v, torch.Tensor):
+                tensors[f"optim.{idx}.{k}"] = v
+            else:
+                scalars[f"{idx}.{k}"] = v
+    meta = {"epoch": epoch, "step": step, "param_groups": opt["param_groups"],
+            "optim_scalars": scalars, "scheduler": scheduler.state_dict() if scheduler else None,
+            "torch_rng": torch.get_rng_state().tolist(), "extra": extra or {}}
+    meta["scheduler"] = _jsonable(meta["scheduler"])
+    save_tensors(path, tensors, metadata={"format": "trnet-train-state",
+                                          "state": json.dumps(meta)})
+
+
+def load_train_state(path: Path, model: nn.Module, optimizer: torch.optim.Optimizer,
+                     scheduler: Any) -> dict:
+    from trnet.checkpoint import load_strict
+
+    tensors = load_tensors(path)
+    meta = json.loads(read_metadata(path)["state"])
+    load_strict(model, {k[6:]: v for k, v in tensors.items() if k.startswith("model.")},
+                str(path))
+    state: dict[int, dict] = {}
+    for k, v in tensors.items():
+        if k.startswith("optim."):
+            _, idx, name = k.split(".", 2)
+            state.setdefault(int(idx), {})[name] = v
+    for k, v in meta["optim_scalars"].items():
+        idx, name = k.split(".", 1)
+        state.setdefault(int(idx), {})[name] = v
+    optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    if scheduler is not None and meta.get("scheduler") is not None:
+        scheduler.load_state_dict(meta["scheduler"])
+    torch.set_rng_state(torch.tensor(meta["torch_rng"], dtype=torch.uint8))
+    return meta
+
+
+def _jsonable(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _jsonable(v) for k, v in d.items() if not callable(v)}
+    if isinstance(d, (list, tuple)):
+        return [_jsonable(v) for v in d]
+    return d
+
+
+# --------------------------------------------------------------------------------------------
+# The loop
+# --------------------------------------------------------------------------------------------
+def fit(module: nn.Module, loss_fn: Callable[[nn.Module, Any], dict],
+        batches: Callable[[int, int, int], Iterable[Any]], steps_per_epoch: int,
+        out_dir: str | Path, cfg: TrainConfig, params: Iterable[nn.Parameter] | None = None,
+        on_epoch_end: Callable[[int, nn.Module], dict] | None = None,
+        resume: bool = True, progress: bool = True, count: Callable[[Any], int] | None = None,
+        stop_after_epochs: int | None = None) -> TrainResult:
+    """Train ``module``; write ``out_dir/train_state.safetensors`` and ``out_dir/log/epoch-*.json``
+    each epoch. With ``resume`` an existing state is loaded and training continues from the next
+    epoch. ``on_epoch_end(epoch, module)`` may return extra numbers (validation metrics) for the
+    log. ``stop_after_epochs`` stops early (for tests of resumption)."""
+    out = Path(out_dir)
+    rank, world = dist_info()
+    seed_everything(cfg.seed + rank)
+    params = [p for p in (params if params is not None else module.parameters())
+              if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    total = cfg.epochs * max(1, steps_per_epoch)
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, cosine_schedule(total, cfg.warmup_steps))
+    start_epoch, step = 0, 0
+    state_path = out / STATE_NAME
+    history: list[dict] = []
+    if resume and state_path.is_file():
+        meta = load_train_state(state_path, module, opt, sched)
+        start_epoch, step = meta["epoch"] + 1, meta["step"]
+        if rank == 0:
+            print(f"resumed from {state_path} after epoch {meta['epoch']} (step {step})")
+    runner: nn.Module = module
+    if world > 1:
+        device_ids = [torch.cuda.current_device()] if torch.cuda.is_available() else None
+        runner = nn.parallel.DistributedDataParallel(module, device_ids=device_ids,
+                                                     find_unused_parameters=True)
+    done = start_epoch
+    for epoch in range(start_epoch, cfg.epochs):
+        if stop_after_epochs is not None and epoch - start_epoch >= stop_after_epochs:
+            break
+        runner.train()
+        t0 = time.time()
+        sums: dict[str, float] = {}
+        n_batches, n_items = 0, 0
+        bar = progress_bar(batches(epoch, rank, world), desc=f"epoch {epoch + 1}/{cfg.epochs}",
+                           total=steps_per_epoch, disable=not progress or rank != 0)
+        for batch in bar:
+            losses = loss_fn(runner, batch)
+            opt.zero_grad(set_to_none=True)
+            losses["total"].backward()
+            if cfg.grad_clip:
+                torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            opt.step()
+            sched.step()
+            step += 1
+            n_batches += 1
+            n_items += count(batch) if count else 1
+            for k, v in losses.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            if hasattr(bar, "set_postfix_str"):
+                rate = n_items / max(1e-9, time.time() - t0)
+                bar.set_postfix_str(f"loss {sums['total'] / n_batches:.3f} | {rate:.1f} scenes/s")
+        if hasattr(bar, "close"):
+            bar.close()
+        record = {"epoch": epoch, "step": step, "lr": sched.get_last_lr()[0],
+                  "seconds": time.time() - t0, "batches": n_batches,
+                  "scenes_per_s": n_items * world / max(1e-9, time.time() - t0),
+                  **{f"train_{k}": v / max(1, n_batches) for k, v in sums.items()}}
+        if on_epoch_end is not None and rank == 0:
+            module.eval()
+            record.update(on_epoch_end(epoch, module))
+        if rank == 0:
+            save_train_state(state_path, module, opt, sched, epoch, step,
+                             extra={"train_config": asdict(cfg)})
+            atomic_write_text(out / "log" / f"epoch-{epoch:03d}.json",
+                              json.dumps(record, indent=2) + "\n")
+            msg = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
+                            for k, v in record.items())
+            print(f"[epoch {epoch + 1}] {msg}", flush=True)
+        history.append(record)
+        done = epoch + 1
+        if world > 1:
+            dist.barrier()
+    return TrainResult(done, history)
