@@ -71,14 +71,16 @@ def test_map_polylines_match_the_raw_json(scene, files):
     assert len(types) == len(scene.map_polylines)
     assert (types == point_types.LANE_CENTERLINE).sum() == len(lanes)
     assert (types == point_types.CROSSWALK).sum() == len(raw["pedestrian_crossings"])
-    # every lane boundary of the JSON is present once, in one direction or the other
-    bounds = {np.round(np.array([[q["x"], q["y"]] for q in ls[side]], np.float32), 2).tobytes()
-              for ls in lanes for side in ("left_lane_boundary", "right_lane_boundary")}
-    got = [np.round(p, 2) for p, t in zip(scene.map_polylines, types)
-           if t == point_types.LANE_BOUNDARY]
-    assert len(got) == len(bounds)
-    for p in got:
-        assert p.tobytes() in bounds or p[::-1].copy().tobytes() in bounds
+    # every lane boundary of the JSON is present exactly once (in either direction)
+
+    def canon(xy: np.ndarray) -> bytes:
+        xy = np.round(xy, 2).astype(np.float32)
+        return min(xy.tobytes(), xy[::-1].copy().tobytes())
+
+    expected = {canon(np.array([[q["x"], q["y"]] for q in ls[side]]))
+                for ls in lanes for side in ("left_lane_boundary", "right_lane_boundary")}
+    got = [canon(p) for p, t in zip(scene.map_polylines, types) if t == point_types.LANE_BOUNDARY]
+    assert len(got) == len(set(got)) and set(got) == expected
     for p in scene.map_polylines:
         assert p.dtype == np.float32 and p.ndim == 2 and p.shape[1] == 2 and len(p) >= 2
 
