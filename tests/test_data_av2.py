@@ -29,7 +29,7 @@ def files():
     pytest.importorskip("av2")
     if not DATA.is_dir():
         pytest.skip(f"{DATA} not present")
-    parquet = sorted(DATA.rglob("scenario_*.parquet"))[0]
+    parquet = min(DATA.rglob("scenario_*.parquet"))
     return parquet, av2_reader.find_map(parquet)
 
 

@@ -58,7 +58,7 @@ def test_shapes_validity_and_contract(scenes):
         t = s.target_indices
         assert t.dtype == np.int64 and t.size >= 1
         assert s.valid[t].all()
-        assert not set(s.agent_ids[i] for i in t) & set(s.meta["crashed"])
+        assert not {s.agent_ids[i] for i in t} & set(s.meta["crashed"])
         assert (s.map_types == point_types.LANE_CENTERLINE).all()
         assert len(s.map_polylines) == len(s.map_types) == len(s.meta["lane_ids"])
         assert json.loads(json.dumps(s.meta)) == s.meta
@@ -194,3 +194,17 @@ def test_cli_writes_a_dataset_that_reads_back(tmp_path, scenes, capsys):
     np.testing.assert_array_equal(cut[0].positions, scenes[0].positions[:, PAST - 3:PAST + 4])
     none, report = sim.load_sim_dir(out, past=PAST + 1)
     assert none == [] and report.counts["window_too_short"] == 2
+
+    # the generic source spec reaches the same reader
+    from trnet.data.sources import load_scenes
+
+    via_spec, report = load_scenes(f"sim:{out}", past=PAST, future=FUTURE, progress=False)
+    assert report.kept == 2 and _same(via_spec[0], scenes[0])
+
+
+@pytest.mark.slow
+def test_default_windows_are_five_seconds_with_several_targets():
+    _needs_highway_env()
+    for s in sim.generate(3, seed=0, progress=False):
+        assert s.num_steps == 50 and s.current_index == 19
+        assert len(s.target_indices) >= 3 and s.num_agents >= 6

@@ -126,13 +126,12 @@ def load_split(args: argparse.Namespace, past: int, future: int):  # type: ignor
     scenes, report = load_scenes(args.data, args.map, past=past, future=future)
     print(f"{args.data}: {report.summary() if hasattr(report, 'summary') else report}",
           file=sys.stderr)
-    scenes = sorted(scenes, key=lambda s: s.scene_id)
     if args.split != "all":
         if kind == "av1" and len(scenes) == sum(AV1_SPLIT):
             n_train = AV1_SPLIT[0]
         else:
             n_train = int(round(len(scenes) * args.train_fraction))
-        train, held = split_scenes(scenes, n_train)
+        train, held = split_scenes(scenes, n_train)  # natural id order
         scenes = train if args.split == "train" else held
     if args.limit:
         scenes = scenes[: args.limit]

@@ -43,6 +43,6 @@ def progress_bar(iterable: Iterable[T], desc: str = "", total: int | None = None
         from tqdm.auto import tqdm
 
         return tqdm(iterable, desc=desc, total=total, disable=disable, dynamic_ncols=True,
-                    file=sys.stderr)
+                    file=sys.stderr, mininterval=0.5 if sys.stderr.isatty() else 30.0)
     except ImportError:
         return _Plain(iterable, desc=desc, total=total, disable=disable)

@@ -8,7 +8,7 @@ from .batch import PGPBatch, build_pgp_batch
 from .checkpoint import load_official_checkpoint, load_pgp, read_official_state_dict, save_pgp
 from .config import (AggregatorConfig, ClusteringConfig, DecoderConfig, EncoderConfig,
                      PGPConfig)
-from .inputs import (PGPInputConfig, PGPSample, build_sample, collate_pgp, prepare_scene_map,
+from .inputs import (PGPInputConfig, PGPSample, build_sample, collate_pgp, prepare_scene,
                      synthetic_inputs)
 from .kmeans import kmeans, ward_ranks
 from .model import PGP
@@ -16,7 +16,7 @@ from .model import PGP
 __all__ = [
     "PGP", "PGPAdapter", "PGPBatch", "PGPConfig", "PGPInputConfig", "PGPRun", "PGPSample",
     "EncoderConfig", "AggregatorConfig", "DecoderConfig", "ClusteringConfig",
-    "build_pgp_batch", "build_sample", "collate_pgp", "prepare_scene_map", "synthetic_inputs",
+    "build_pgp_batch", "build_sample", "collate_pgp", "prepare_scene", "synthetic_inputs",
     "load_official_checkpoint", "read_official_state_dict", "save_pgp", "load_pgp",
     "kmeans", "ward_ranks", "cluster_features", "recover_labels", "is_pgp_like",
 ]

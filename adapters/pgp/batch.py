@@ -21,7 +21,7 @@ from trnet.data.batch import collate
 from trnet.data.scene import AGENT_TYPES, Batch, Scene
 from trnet.types import SceneContext
 
-from .inputs import PGPInputConfig, build_sample, collate_pgp, prepare_scene_map
+from .inputs import PGPInputConfig, build_sample, collate_pgp, prepare_scene
 
 
 @dataclass(frozen=True)
@@ -133,10 +133,10 @@ def build_pgp_batch(batch: Batch | Sequence[Scene], config: PGPInputConfig = PGP
     future_mask = torch.zeros(B, N, F, dtype=torch.bool)
     stats: Counter = Counter()
     for s, window in enumerate(b.windows):
-        scene_map = prepare_scene_map(window, config)
-        stats[f"lane_successors:{scene_map.successor_source}"] += 1
-        stats["lanes"] += scene_map.stats["lanes"]
-        stats["lanes_without_successor"] += scene_map.stats["lanes_without_successor"]
+        prepared = prepare_scene(window, config)
+        stats[f"lane_successors:{prepared.successor_source}"] += 1
+        stats["lanes"] += prepared.stats["lanes"]
+        stats["lanes_without_successor"] += prepared.stats["lanes_without_successor"]
         fut, fval = future_at_pgp_rate(window, config)
         n_w = window.num_agents
         future[s, :n_w] = torch.from_numpy(fut)
@@ -150,7 +150,7 @@ def build_pgp_batch(batch: Batch | Sequence[Scene], config: PGPInputConfig = PGP
                                      f"in agent_types={tuple(agent_types)}")
                 stats[f"agents_not_predicted:{kind}"] += 1
                 continue
-            sample = build_sample(window, a, config, scene_map)
+            sample = build_sample(window, a, config, prepared)
             stats.update(sample.stats)
             samples.append(sample)
             rows.append((s, a))

@@ -57,7 +57,8 @@ from trnet.data.scene import Scene
 
 from .frames import to_agent_frame, wrap_angle
 from .lanegraph import (LaneGraph, assign_pose_to_node, build_lane_graph, in_extent,
-                        infer_successors, lane_poses, points_in_polygon, visited_edges)
+                        infer_successors, lane_poses, padded_poses, points_in_polygon,
+                        visited_edges)
 
 VEHICLE_TYPES = ("vehicle", "cyclist")
 PEDESTRIAN_TYPES = ("pedestrian",)
@@ -104,24 +105,37 @@ class PGPInputConfig:
 
 # --- per-scene map ------------------------------------------------------------------------------
 @dataclass
-class SceneMap:
-    """The lanes (``(x, y, yaw)`` poses in the scene frame), their successors and the crosswalk
-    polygons of one scene, computed once and shared by all its agents."""
+class PreparedScene:
+    """What every agent of one scene shares, computed once: the lanes (``(x, y, yaw)`` poses in
+    the scene frame) with their crosswalk flags, their successors, the crosswalk polygons, and the
+    motion states ``[A,T,3]`` of every agent at the keyframes up to the current step."""
 
     lanes: list[np.ndarray]
+    lane_flags: list[np.ndarray]
+    lane_boxes: np.ndarray
     successors: list[list[int]]
     crosswalks: list[np.ndarray]
     successor_source: str
+    motion: np.ndarray
+    stride: int
     stats: dict = field(default_factory=dict)
 
 
-def prepare_scene_map(scene: Scene, cfg: PGPInputConfig = PGPInputConfig()) -> SceneMap:
+def prepare_scene(scene: Scene, cfg: PGPInputConfig = PGPInputConfig()) -> PreparedScene:
     types = np.asarray(scene.map_types, np.int64)
     lane_idx = np.flatnonzero(types == pt.LANE_CENTERLINE)
     lanes = [lane_poses(scene.map_polylines[i], cfg.polyline_resolution) for i in lane_idx]
     crosswalks = [np.asarray(scene.map_polylines[i], np.float64)[:, :2]
                   for i in np.flatnonzero(types == pt.CROSSWALK)
                   if len(scene.map_polylines[i]) >= 3]
+    flags = []
+    for lane in lanes:
+        f = np.zeros((len(lane), 2))  # stop_line (never available), ped_crossing
+        for poly in crosswalks:
+            f[:, 1] = np.maximum(f[:, 1], points_in_polygon(lane[:, :2], poly))
+        flags.append(f)
+    boxes = np.array([[*l[:, :2].min(0), *l[:, :2].max(0)] if len(l) else [np.inf] * 4
+                      for l in lanes]).reshape(-1, 4)
     succ, source = None, "geometry"
     if cfg.successors in ("auto", "map"):
         succ = _map_successors(scene, lane_idx)
@@ -132,9 +146,15 @@ def prepare_scene_map(scene: Scene, cfg: PGPInputConfig = PGPInputConfig()) -> S
                              "lane exit links in meta['lane_graph']")
     if succ is None:
         succ = infer_successors(lanes, cfg.succ_max_gap, cfg.succ_max_yaw)
-    return SceneMap(lanes, succ, crosswalks, source,
-                    stats={"lanes": len(lanes), "crosswalks": len(crosswalks),
-                           "lanes_without_successor": sum(1 for s in succ if not s)})
+    stride = _keyframe_stride(scene, cfg)
+    motion = np.zeros((scene.num_agents, scene.num_steps, 3))
+    t = scene.current_index
+    for s in range(t, -1, -stride):
+        for a in np.flatnonzero(scene.valid[:, s]):
+            motion[a, s] = motion_state(scene, int(a), s, stride, cfg)
+    return PreparedScene(lanes, flags, boxes, succ, crosswalks, source, motion, stride,
+                         stats={"lanes": len(lanes), "crosswalks": len(crosswalks),
+                                "lanes_without_successor": sum(1 for s in succ if not s)})
 
 
 def _map_successors(scene: Scene, lane_idx: np.ndarray) -> list[list[int]] | None:
@@ -228,7 +248,7 @@ class PGPSample:
 
 
 def build_sample(scene: Scene, agent: int, cfg: PGPInputConfig = PGPInputConfig(),
-                 scene_map: SceneMap | None = None) -> PGPSample:
+                 prepared: PreparedScene | None = None) -> PGPSample:
     """PGP inputs for agent ``agent`` of ``scene`` at ``scene.current_index``."""
     if not 0 <= agent < scene.num_agents:
         raise ValueError(f"build_sample(agent): expected an index in [0, {scene.num_agents}), "
@@ -237,8 +257,9 @@ def build_sample(scene: Scene, agent: int, cfg: PGPInputConfig = PGPInputConfig(
     if not scene.valid[agent, t]:
         raise ValueError(f"build_sample: scene {scene.scene_id!r} agent {scene.agent_ids[agent]!r}"
                          f": expected a valid current step {t}, got an unobserved one")
-    stride = _keyframe_stride(scene, cfg)
-    scene_map = scene_map if scene_map is not None else prepare_scene_map(scene, cfg)
+    prepared = prepared if prepared is not None else prepare_scene(scene, cfg)
+    stride = prepared.stride
+    motion = prepared.motion
     stats: Counter = Counter()
     origin = scene.positions[agent, t].astype(np.float64)
     yaw = float(scene.headings[agent, t])
@@ -250,9 +271,9 @@ def build_sample(scene: Scene, agent: int, cfg: PGPInputConfig = PGPInputConfig(
     if past:
         xy = to_agent_frame(scene.positions[agent, past[::-1]], origin, yaw)
         target[-len(past) - 1:-1, :2] = xy
-    target[-1, 2:] = motion_state(scene, agent, t, stride, cfg)
+    target[-1, 2:] = motion[agent, t]
     for k, q in enumerate(past):
-        target[-(k + 2), 2:] = motion_state(scene, agent, q, stride, cfg)
+        target[-(k + 2), 2:] = motion[agent, q]
 
     # neighbours
     vehicles, pedestrians = [], []
@@ -268,12 +289,12 @@ def build_sample(scene: Scene, agent: int, cfg: PGPInputConfig = PGPInputConfig(
         if not in_extent(xy, cfg.map_extent).any():
             stats["neighbour_outside_extent"] += 1
             continue
-        ms = np.stack([motion_state(scene, j, q, stride, cfg) for q in steps[::-1]])
+        ms = motion[j, steps[::-1]]
         (vehicles if kind in VEHICLE_TYPES else pedestrians).append(
             np.concatenate([xy, ms], axis=1))
 
     # lane graph
-    graph = _lane_graph(scene_map, origin, yaw, cfg)
+    graph = _lane_graph(prepared, origin, yaw, cfg)
     if graph.dummy:
         stats["no_lane_in_extent"] += 1
     poses = graph.poses()
@@ -306,25 +327,33 @@ def build_sample(scene: Scene, agent: int, cfg: PGPInputConfig = PGPInputConfig(
                      goal_from, evf, origin, yaw, stats)
 
 
-def _lane_graph(scene_map: SceneMap, origin: np.ndarray, yaw: float,
+def _lane_graph(prepared: PreparedScene, origin: np.ndarray, yaw: float,
                 cfg: PGPInputConfig) -> LaneGraph:
+    """Lanes with a point in the axis-aligned box of half-width ``lane_radius`` around the
+    agent, in its frame, split into nodes (see :func:`.lanegraph.build_lane_graph`)."""
     r = cfg.lane_radius
+    boxes = prepared.lane_boxes
+    near = ((boxes[:, 0] <= origin[0] + r) & (boxes[:, 2] >= origin[0] - r)
+            & (boxes[:, 1] <= origin[1] + r) & (boxes[:, 3] >= origin[1] - r))
     local, ids = [], []
-    for lid, lane in enumerate(scene_map.lanes):
-        if len(lane) == 0:
-            continue
-        d = np.abs(lane[:, :2] - origin)
-        if not ((d[:, 0] <= r) & (d[:, 1] <= r)).any():
-            continue
-        xy = to_agent_frame(lane[:, :2], origin, yaw)
-        rel_yaw = wrap_angle(lane[:, 2] - yaw)
-        cross = np.zeros(len(lane))
-        for poly in scene_map.crosswalks:
-            cross = np.maximum(cross, points_in_polygon(lane[:, :2], poly).astype(float))
-        stop = np.zeros(len(lane))
-        local.append(np.concatenate([xy, rel_yaw[:, None], stop[:, None], cross[:, None]], 1))
-        ids.append(lid)
-    return build_lane_graph(local, ids, scene_map.successors, cfg.polyline_length,
+    cand = np.flatnonzero(near).tolist()
+    if cand:
+        lanes = [prepared.lanes[i] for i in cand]
+        allp = np.concatenate(lanes)
+        d = np.abs(allp[:, :2] - origin)
+        box = (d[:, 0] <= r) & (d[:, 1] <= r)
+        xy = to_agent_frame(allp[:, :2], origin, yaw)
+        rel = wrap_angle(allp[:, 2] - yaw)
+        start = 0
+        for lid, lane in zip(cand, lanes):
+            sl = slice(start, start + len(lane))
+            start += len(lane)
+            if not box[sl].any():
+                continue
+            local.append(np.concatenate([xy[sl], rel[sl, None], prepared.lane_flags[lid]],
+                                        axis=1))
+            ids.append(lid)
+    return build_lane_graph(local, ids, prepared.successors, cfg.polyline_length,
                             cfg.map_extent, cfg.prox_dist, cfg.prox_yaw)
 
 
@@ -340,13 +369,17 @@ def _pad_agents(agents: list[np.ndarray], n: int, rows: int) -> tuple[np.ndarray
 
 def _agent_node_mask(graph: LaneGraph, feats: np.ndarray, masks: np.ndarray, n_nodes: int,
                      dist: float) -> np.ndarray:
+    """``[n_nodes, V]``: 0 where agent ``j``'s row ``-1`` (official quirk, see the module
+    docstring) lies within ``dist`` of a pose of node ``i``, else 1 (and 1 for empty slots)."""
     out = np.ones((n_nodes, len(feats)))
     present = (masks[:, :, 0] == 0).any(1)
-    for i, node in enumerate(graph.nodes):
-        for j in np.flatnonzero(present):
-            loc = feats[j, -1, :2]                      # row -1 of the padded history (official)
-            if np.linalg.norm(node[:, :2] - loc, axis=1).min() <= dist:
-                out[i, j] = 0
+    if not present.any():
+        return out
+    padded, pmask = padded_poses(graph.nodes)                     # [n,P,3], [n,P]
+    loc = feats[present, -1, :2]                                  # [V',2]
+    d = np.linalg.norm(padded[:, :, None, :2] - loc[None, None], axis=-1)    # [n,P,V']
+    d = np.where(pmask[:, :, None], d, np.inf).min(1)                        # [n,V']
+    out[:graph.num_nodes, np.flatnonzero(present)] = np.where(d <= dist, 0.0, 1.0)
     return out
 
 

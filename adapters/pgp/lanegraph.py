@@ -143,48 +143,83 @@ def _mean_yaw(poses: np.ndarray) -> float:
 
 def proximal_edges(nodes: list[np.ndarray], e_succ: list[list[int]], dist_thresh: float = 4.0,
                    yaw_thresh: float = np.pi / 4) -> list[list[int]]:
-    """Symmetric proximal edges between nodes that are not successors of each other."""
+    """Symmetric proximal edges between nodes that are not successors of each other (official
+    ``get_proximal_edges``: closest pose pair within ``dist_thresh`` and mean headings within
+    ``yaw_thresh``); each list is in increasing node order."""
     n = len(nodes)
     out: list[list[int]] = [[] for _ in range(n)]
     if n < 2:
         return out
+    padded, mask = padded_poses(nodes)
     lo = np.array([nd[:, :2].min(0) for nd in nodes])
     hi = np.array([nd[:, :2].max(0) for nd in nodes])
-    # bounding-box gap <= threshold is necessary for a pose pair within the threshold
+    # a bounding-box gap within the threshold is necessary for a pose pair within it
     gap = np.maximum(0.0, np.maximum(lo[:, None] - hi[None], lo[None] - hi[:, None]))
-    near = np.linalg.norm(gap, axis=-1) <= dist_thresh
+    cand = np.linalg.norm(gap, axis=-1) <= dist_thresh
+    cand &= np.triu(np.ones((n, n), dtype=bool), 1)
+    for i, succ in enumerate(e_succ):
+        for j in succ:
+            cand[i, j] = cand[j, i] = False
+    ii, jj = np.nonzero(cand)
+    if len(ii) == 0:
+        return out
+    d = np.linalg.norm(padded[ii, :, None, :2] - padded[jj, None, :, :2], axis=-1)
+    d = np.where(mask[ii, :, None] & mask[jj, None, :], d, np.inf).reshape(len(ii), -1).min(1)
     yaws = np.array([_mean_yaw(nd) for nd in nodes])
-    succ = [set(s) for s in e_succ]
-    for i in range(n):
-        for j in np.flatnonzero(near[i, i + 1:]) + i + 1:
-            j = int(j)
-            if j in succ[i] or i in succ[j]:
-                continue
-            d = np.linalg.norm(nodes[i][:, None, :2] - nodes[j][None, :, :2], axis=-1).min()
-            if d <= dist_thresh and abs(wrap_angle(yaws[i] - yaws[j])) <= yaw_thresh:
-                out[i].append(j)
-                out[j].append(i)
-    return out
+    ok = (d <= dist_thresh) & (np.abs(wrap_angle(yaws[ii] - yaws[jj])) <= yaw_thresh)
+    for i, j in zip(ii[ok].tolist(), jj[ok].tolist()):
+        out[i].append(j)
+        out[j].append(i)
+    return [sorted(o) for o in out]
 
 
-def assign_pose_to_node(node_poses: list[np.ndarray], pose: np.ndarray, dist_thresh: float = 5.0,
+def padded_poses(node_poses: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Stack ``[n_i,>=3]`` node poses into ``[N,P,3]`` (NaN padding) and a ``[N,P]`` mask."""
+    P = max(len(nd) for nd in node_poses)
+    out = np.full((len(node_poses), P, 3), np.nan)
+    mask = np.zeros((len(node_poses), P), dtype=bool)
+    for i, nd in enumerate(node_poses):
+        out[i, :len(nd)] = nd[:, :3]
+        mask[i, :len(nd)] = True
+    return out, mask
+
+
+def assign_poses_to_nodes(index: tuple[np.ndarray, np.ndarray], poses: np.ndarray,
+                          dist_thresh: float = 5.0,
+                          yaw_thresh: float = np.pi / 3) -> tuple[np.ndarray, np.ndarray]:
+    """Vectorised core of :func:`assign_pose_to_node` for ``poses`` ``[M,3]``.
+
+    Returns the assigned node of each pose ``[M]`` and the qualifying-node matrix ``[M,N]``.
+    """
+    padded, mask = index
+    d = np.linalg.norm(padded[None, :, :, :2] - poses[:, None, None, :2], axis=-1)  # [M,N,P]
+    d = np.where(mask[None], d, np.inf)
+    k = np.argmin(d, axis=2)                                                        # [M,N]
+    dists = np.take_along_axis(d, k[..., None], axis=2)[..., 0]
+    lane_yaw = padded[np.arange(padded.shape[0])[None, :], k, 2]
+    ok = (dists <= dist_thresh) & (np.abs(wrap_angle(lane_yaw - poses[:, None, 2])) <= yaw_thresh)
+    masked = np.where(ok, dists, np.inf)
+    best_ok = np.argmin(masked, axis=1)
+    nearest = np.argmin(dists, axis=1)
+    return np.where(ok.any(1), best_ok, nearest), ok
+
+
+def assign_pose_to_node(node_poses: list[np.ndarray] | tuple[np.ndarray, np.ndarray],
+                        pose: np.ndarray, dist_thresh: float = 5.0,
                         yaw_thresh: float = np.pi / 3,
                         multiple: bool = False) -> np.ndarray | int:
     """The node closest to ``pose`` among those within ``dist_thresh`` whose heading (at its pose
-    nearest to ``pose``) is within ``yaw_thresh``; the nearest node if none qualifies. With
-    ``multiple``, all qualifying nodes (or ``[nearest]``)."""
-    dists, yaw_diff = [], []
-    for nd in node_poses:
-        d = np.linalg.norm(nd[:, :2] - pose[:2], axis=1)
-        k = int(np.argmin(d))
-        dists.append(d[k])
-        yaw_diff.append(abs(wrap_angle(nd[k, 2] - pose[2])))
-    dists_a, yaw_a = np.asarray(dists), np.asarray(yaw_diff)
-    ok = np.flatnonzero((dists_a <= dist_thresh) & (yaw_a <= yaw_thresh))
-    if len(ok):
-        return ok if multiple else int(ok[np.argmin(dists_a[ok])])
-    best = int(np.argmin(dists_a))
-    return np.array([best]) if multiple else best
+    nearest to ``pose``) is within ``yaw_thresh``; the nearest node if none qualifies
+    (official ``assign_pose_to_node``). With ``multiple``, all qualifying nodes (or
+    ``[nearest]``). ``node_poses`` is a list of ``[n_i,>=3]`` arrays or the output of
+    :func:`padded_poses`."""
+    index = padded_poses(node_poses) if isinstance(node_poses, list) else node_poses
+    node, ok = assign_poses_to_nodes(index, np.asarray(pose, np.float64)[None], dist_thresh,
+                                     yaw_thresh)
+    if multiple:
+        q = np.flatnonzero(ok[0])
+        return q if len(q) else np.array([int(node[0])])
+    return int(node[0])
 
 
 @dataclass
@@ -245,12 +280,15 @@ def build_lane_graph(lanes_local: list[np.ndarray], lane_ids: list[int],
     nodes, node_lane = [], []
     dropped = 0
     for lane, lid in zip(lanes_local, lane_ids):
+        inside = in_extent(lane[:, :2], extent)
+        start = 0
         for piece in split_lane(lane, polyline_length):
-            if in_extent(piece[:, :2], extent).any():
+            if inside[start:start + len(piece)].any():
                 nodes.append(piece)
                 node_lane.append(lid)
             else:
                 dropped += 1
+            start += len(piece)
     if not nodes:
         return LaneGraph([np.zeros((1, 6))], [-1], [[]], [[]], dummy=True,
                          stats={"nodes_outside_extent": dropped})
@@ -282,6 +320,7 @@ def visited_edges(graph: LaneGraph, s_next: np.ndarray, etype: np.ndarray, futur
         there is the node index; the collate step adds the padded node count).
     """
     poses = graph.poses()
+    index = padded_poses(poses)
     F = len(future)
     q = np.linspace(0, F, F * 10 + 1)
     g = np.linspace(0, F, F + 1)
@@ -294,7 +333,8 @@ def visited_edges(graph: LaneGraph, s_next: np.ndarray, etype: np.ndarray, futur
     node_seq = np.zeros(horizon, dtype=np.int64)
     evf = np.zeros_like(s_next)
     step = 0
-    current = int(assign_pose_to_node(poses, np.array([fut[0, 0], fut[0, 1], yaw[0]])))
+    assigned, _ = assign_poses_to_nodes(index, np.concatenate([fut, yaw[:, None]], axis=1))
+    current = int(assigned[0])
     node_seq[0] = current
     pad = polyline_length * resolution / 2
     x0, x1, y0, y1 = extent
@@ -305,7 +345,7 @@ def visited_edges(graph: LaneGraph, s_next: np.ndarray, etype: np.ndarray, futur
             break
         if np.linalg.norm(poses[current][:, :2] - pose[:2], axis=1).min() < 1.5:
             continue
-        new = int(assign_pose_to_node(poses, pose))
+        new = int(assigned[n])
         if new == current:
             continue
         hit = np.flatnonzero((s_next[current] == new) & (etype[current] > 0))

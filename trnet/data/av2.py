@@ -26,7 +26,6 @@ Each scenario becomes one :class:`~trnet.data.scene.Scene`:
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -34,6 +33,7 @@ import numpy as np
 
 from trnet import point_types
 from trnet.data.scene import AGENT_TYPES, Scene, SkipReport
+from trnet.progress import progress_bar
 
 AV2_STEPS = 110
 AV2_CURRENT_INDEX = 49
@@ -226,18 +226,6 @@ def _scenario_files(directory: Path) -> list[Path]:
     return sorted(directory.rglob("scenario_*.parquet"))
 
 
-def _bar(items: Iterable[Path], total: int, enabled: bool) -> Iterator[Path]:
-    if enabled:
-        try:
-            from tqdm import tqdm
-
-            yield from tqdm(items, total=total, desc="av2 scenarios", unit="file")
-            return
-        except ImportError:
-            pass
-    yield from items
-
-
 def read_av2_dir(
     directory: str | Path,
     *,
@@ -266,7 +254,8 @@ def read_av2_dir(
         files = files[:limit]
     report = SkipReport()
     scenes: list[Scene] = []
-    for parquet in _bar(files, len(files), progress):
+    for parquet in progress_bar(files, desc="av2 scenarios", total=len(files),
+                                disable=not progress):
         map_json = find_map(parquet)
         if map_json is None:
             if require_map:

@@ -12,7 +12,13 @@ rules), ``roundabout`` (roundabout-v0, a two-lane ring with four entries) and ``
 - **Traffic.** On top of each env's own initial vehicles we place extra IDM vehicles at reset
   and keep spawning new ones at the road entries (each with a random reachable destination), and
   remove vehicles that reach the end of an exit road. Vehicles that appear or leave mid-window
-  get ``valid = False`` outside their lifetime.
+  get ``valid = False`` outside their lifetime. highway-env's IDM vehicles have no right of way
+  at the roundabout entries, so there we add a give-way rule (entering vehicles slow to a stop
+  line while a ring vehicle approaches the merge point), and in the intersection and the
+  roundabout vehicles see leaders across lane-segment ends
+  (``neighbour_vehicles_connected_lanes``). Both cut crashes; some remain (highway-env's
+  vehicles do crash): crashed vehicles stay in the scene, stopped, and are never targets
+  (``meta["crashed"]`` lists them).
 - **Ego.** The env's controlled vehicle is one of the agents (id ``ego``). By default
   (``ego="idm"``) it is replaced by an IDM vehicle with a random reachable destination, like
   the others; with ``ego="random"`` it keeps the env's meta-actions and gets a random one
@@ -25,8 +31,10 @@ rules), ``roundabout`` (roundabout-v0, a two-lane ring with four entries) and ``
 - **Map.** Every lane of the road network, sampled every ``lane_spacing`` metres along its
   centre (``lane.position(s, 0)``), as ``LANE_CENTERLINE`` polylines.
 - **Determinism.** Episode ``e`` of env ``name`` under ``seed`` is reset with a seed drawn from
-  ``numpy.random.SeedSequence([seed, env_code, e])`` and takes its ego actions from
-  ``default_rng`` of the same sequence, so a scene depends only on ``(seed, name, e)``: the same
+  ``numpy.random.SeedSequence([seed, env_code, e])`` and takes all our own draws (placements,
+  spawns, speeds, destinations, ego actions) from ``default_rng`` of the same sequence; the
+  env's own draws come from its ``np_random``, seeded by the reset. So a scene depends only on
+  ``(seed, name, e)``: the same
   seed gives identical arrays, whatever other envs or how many scenes are generated with it, and
   different seeds give independent episodes (``reset(seed=seed + e)`` would make the datasets of
   seeds 0 and 1 share all but one episode). intersection-v0 overwrites IDMVehicle *class*
@@ -50,6 +58,7 @@ import numpy as np
 
 from trnet import point_types
 from trnet.data.scene import Scene, SkipReport
+from trnet.progress import progress_bar
 
 DT = 0.1  # seconds per recorded step
 LaneIndex = tuple[str, str, int]
@@ -156,7 +165,7 @@ def _restore_vehicle_class_defaults() -> None:
 
 
 def episode_seeds(seed: int, name: str, episode: int) -> tuple[int, np.random.Generator]:
-    """The env reset seed and the action generator of one episode."""
+    """The env reset seed and the generator of all our own draws in one episode."""
     ss = np.random.SeedSequence([int(seed), TRAFFIC[name].code, int(episode)])
     reset_seed = int(ss.generate_state(1, dtype=np.uint32)[0] & 0x7FFFFFFF)
     return reset_seed, np.random.default_rng(ss)
@@ -437,17 +446,6 @@ def simulate_episode(
     )
 
 
-def _progress(total: int, enabled: bool) -> Any:
-    if enabled:
-        try:
-            from tqdm import tqdm
-
-            return tqdm(total=total, desc="sim scenes", unit="scene")
-        except ImportError:
-            pass
-    return None
-
-
 def _env_schedule(scenes: int, envs: Sequence[str]) -> Iterator[str]:
     for i in range(scenes):
         yield envs[i % len(envs)]
@@ -486,10 +484,11 @@ def generate(
     accepted = dict.fromkeys(envs, 0)
     max_rejects = 20 + scenes
     out: list[Scene] = []
-    bar = _progress(scenes, progress)
+    schedule = list(_env_schedule(scenes, envs))
+    bar = progress_bar(schedule, desc="sim scenes", total=scenes, disable=not progress)
     t0 = time.perf_counter()
     try:
-        for name in _env_schedule(scenes, envs):
+        for name in bar:
             if name not in made:
                 made[name] = make_env(name, opts.substeps)
             while True:
@@ -506,11 +505,8 @@ def generate(
                     )
             accepted[name] += 1
             out.append(scene)
-            if bar is not None:
-                bar.update(1)
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
         for env in made.values():
             env.close()
     if stats is not None:

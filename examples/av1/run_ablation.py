@@ -1,0 +1,98 @@
+"""R-Pred's ablation on real Argoverse 1 with the built-in first stage (issues 3 and 7).
+
+    python examples/av1/run_ablation.py --work runs/av1 [--first-epochs 6 --head-epochs 8]
+
+1. Train the built-in predictor on the 2,400 training sequences, with the navigation map and
+   without it.
+2. Cache its frozen proposals on all 2,900 sequences.
+3. Train TRNet heads on the 2,400 cached training scenes: +PIA, +TQSA, both (map first stage).
+4. Evaluate on the 500 held-out sequences (argoverse convention, k=6 and k=1) and write
+   ``results.json`` plus a markdown table. Every step resumes where it stopped.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import torch
+
+from trnet import jobs
+from trnet.baseline import BaselineConfig
+from trnet.cache import ProposalCache
+from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
+from trnet.train import TrainConfig
+
+DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
+VARIANTS = {"pia": dict(use_tqsa=False, use_pia=True), "tqsa": dict(use_tqsa=True, use_pia=False),
+            "both": dict(use_tqsa=True, use_pia=True)}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--work", default="runs/av1")
+    ap.add_argument("--data", default=str(DATA / "av1"))
+    ap.add_argument("--map", default=str(DATA / "av1-navmap"))
+    ap.add_argument("--first-epochs", type=int, default=6)
+    ap.add_argument("--head-epochs", type=int, default=8)
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--limit", type=int, default=None, help="scenes (for a quick run)")
+    ap.add_argument("--variants", default="pia,tqsa,both")
+    ap.add_argument("--maps", default="navmap,none")
+    args = ap.parse_args()
+    work = Path(args.work)
+    results_path = work / "results.json"
+    results = json.loads(results_path.read_text()) if results_path.is_file() else {}
+
+    for map_kind in args.maps.split(","):
+        map_spec = f"navmap:{args.map}" if map_kind == "navmap" else None
+        scenes, report = load_scenes(f"av1:{args.data}", map_spec, past=20, future=30)
+        print(f"[{map_kind}] {report.summary()}")
+        if args.limit:
+            scenes = scenes[: args.limit]
+        n_train = AV1_SPLIT[0] if len(scenes) == sum(AV1_SPLIT) else int(len(scenes) * 0.8)
+        train, held = split_scenes(scenes, n_train)  # natural id order: 2,400 / 500
+        scenes = train + held
+        train_idx, held_idx = list(range(n_train)), list(range(n_train, len(scenes)))
+        run = work / f"first_{map_kind}"
+        bcfg = BaselineConfig(use_map=map_spec is not None)
+        tcfg = TrainConfig(epochs=args.first_epochs, batch_size=args.batch_size)
+        if not (run / "first_stage" / "baseline.safetensors").is_file():
+            jobs.train_baseline([scenes[i] for i in train_idx], run, bcfg, tcfg, max_agents=32)
+            jobs.write_weights_info(run, {"adapter": "baseline", "past": 20, "future": 30,
+                                          "map": "navmap" if map_spec else None,
+                                          "data": "av1 (first 2,400 sequences by id)",
+                                          "first_epochs": args.first_epochs})
+        first = jobs.baseline_first_stage(run / "first_stage", max_agents=32)
+        cache_dir = run / "cache"
+        if not (cache_dir / "index.json").is_file():
+            jobs.build_cache(first, scenes, cache_dir, meta={"map": map_kind})
+        cache = ProposalCache(cache_dir)
+        key = f"baseline_{map_kind}"
+        results.setdefault(key, {})
+        results[key]["first_stage"] = jobs.evaluate_cache(None, cache, held_idx)
+        results[key]["counts"] = {"train": len(train_idx), "heldout": len(held_idx),
+                                  "skips": report.to_dict()}
+        results_path.write_text(json.dumps(results, indent=2))
+        if map_kind != "navmap" and "navmap" in args.maps:
+            continue  # heads only on the map-aware first stage (TQSA needs the map)
+        for name in args.variants.split(","):
+            out = run / f"head_{name}"
+            if not (out / "trnet" / "trnet.safetensors").is_file():
+                hcfg = jobs.head_config_for(cache, **VARIANTS[name])
+                jobs.train_head(cache, out, hcfg,
+                                TrainConfig(epochs=args.head_epochs, batch_size=args.batch_size),
+                                indices=train_idx)
+            from trnet import TRNet
+
+            head = TRNet.from_pretrained(out / "trnet")
+            results[key][name] = jobs.evaluate_cache(head, cache, held_idx)
+            results_path.write_text(json.dumps(results, indent=2))
+            print(name, json.dumps(results[key][name]["refined"]))
+    print(f"wrote {results_path}")
+
+
+if __name__ == "__main__":
+    torch.set_num_threads(2)
+    main()

@@ -1,0 +1,121 @@
+"""Proposal caches, the training loop (resume, logs), DDP under torchrun, evaluation."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+from helpers import random_inputs
+from trnet import TRNet, jobs
+from trnet.cache import ProposalCache, write_cache
+from trnet.checkpoint import load_tensors
+from trnet.train import TrainConfig, epoch_indices
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def make_cache(path, scenes=12, seed=0):
+    def gen():
+        for k in range(scenes // 4):
+            p, s = random_inputs(B=4, N=3 + k, M=3, F=6, D=8, L=10 + 5 * k, seed=seed + k,
+                                 dtype=torch.float32)
+            tm = torch.zeros(4, 3 + k, dtype=torch.bool)
+            tm[:, 0] = True
+            p = p.replace(target_mask=tm)
+            fut = p.trajectories[:, :, 0] + 0.3
+            fm = torch.ones(fut.shape[:-1], dtype=torch.bool)
+            yield p, s, fut, fm, [f"s{k}_{b}" for b in range(4)]
+
+    return write_cache(gen(), path, meta={"what": "test"}, scenes_per_shard=5)
+
+
+def test_cache_round_trip_is_exact_and_lazy(tmp_path):
+    p, s = random_inputs(B=2, N=4, M=3, F=6, D=8, L=9, dtype=torch.float32)
+    fut = p.trajectories[:, :, 1]
+    fm = torch.rand(2, 4, 6) > 0.2
+    write_cache([(p, s, fut, fm, ["a", "b"])], tmp_path)
+    c = ProposalCache(tmp_path)
+    assert len(c) == 2 and c.scene_ids == ["a", "b"]
+    b = next(c.batches(2))
+    assert torch.equal(b.proposals.trajectories, p.trajectories)
+    assert torch.equal(b.proposals.features, p.features)
+    assert torch.equal(b.scene.points, s.points) and torch.equal(b.future_mask, fm)
+    assert torch.equal(b.proposals.target_mask, p.target_mask)
+    index = json.loads((tmp_path / "index.json").read_text())
+    assert index["num_modes"] == 3 and index["feature_dim"] == 8
+
+
+def test_cache_with_ragged_scenes_and_shards(tmp_path):
+    make_cache(tmp_path, scenes=12)
+    c = ProposalCache(tmp_path)
+    assert len(c) == 12 and len(c.index["shards"]) == 3
+    sizes = [c[i]["trajectories"].shape[0] for i in range(12)]
+    assert sizes == [3] * 4 + [4] * 4 + [5] * 4
+    b = list(c.batches(5))
+    assert [x.proposals.batch_size for x in b] == [5, 5, 2]
+    assert not b[0].proposals.agent_mask[0, 3] and b[0].proposals.agent_mask[4, 3]
+
+
+def test_training_resumes_exactly(tmp_path):
+    make_cache(tmp_path / "cache")
+    c = ProposalCache(tmp_path / "cache")
+    hcfg = jobs.head_config_for(c, d_model=16, num_heads=2)
+    tcfg = TrainConfig(epochs=3, batch_size=4, seed=1)
+    straight = jobs.train_head(c, tmp_path / "a", hcfg, tcfg, progress=False)
+    jobs.train_head(c, tmp_path / "b", hcfg, tcfg, progress=False, stop_after_epochs=1)
+    assert sorted(p.name for p in (tmp_path / "b" / "trnet_train" / "log").iterdir()) == [
+        "epoch-000.json"]
+    resumed = jobs.train_head(c, tmp_path / "b", hcfg, tcfg, progress=False)
+    a, b = straight.state_dict(), resumed.state_dict()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    log = json.loads((tmp_path / "b" / "trnet_train" / "log" / "epoch-002.json").read_text())
+    assert log["epoch"] == 2 and log["train_total"] == log["train_total"]  # finite, present
+    assert abs(log["lr"]) < 1e-12  # cosine decays to zero at the end
+    again = TRNet.from_pretrained(tmp_path / "b" / "trnet")
+    assert all(torch.equal(again.state_dict()[k], b[k]) for k in b)
+
+
+def test_epoch_indices_partition_across_ranks():
+    for n in (10, 11):
+        parts = [epoch_indices(n, 4, 0, r, 3) for r in range(3)]
+        assert len({len(p) for p in parts}) == 1
+        assert set(sum(parts, [])) == set(range(n))
+    assert epoch_indices(8, 0, 0, 0, 1) != epoch_indices(8, 1, 0, 0, 1)
+
+
+def test_ddp_two_processes_end_with_identical_weights(tmp_path):
+    make_cache(tmp_path / "cache")
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO / "tests"))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2",
+           "--master_port=29531", str(REPO / "tests" / "ddp_worker.py"),
+           str(tmp_path / "cache"), str(tmp_path / "out")]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    w0 = load_tensors(tmp_path / "out" / "rank0.safetensors")
+    w1 = load_tensors(tmp_path / "out" / "rank1.safetensors")
+    assert w0.keys() == w1.keys()
+    assert all(torch.equal(w0[k], w1[k]) for k in w0)
+    torch.manual_seed(0)  # and training did move the weights away from the initialisation
+    c = ProposalCache(tmp_path / "cache")
+    init = TRNet(jobs.head_config_for(c, d_model=16, num_heads=2)).state_dict()
+    assert any(not torch.equal(init[k], w0[k]) for k in init)
+
+
+def test_evaluate_cache_reports_both_stages(tmp_path):
+    make_cache(tmp_path / "cache")
+    c = ProposalCache(tmp_path / "cache")
+    head = TRNet(jobs.head_config_for(c, d_model=16, num_heads=2))
+    r = jobs.evaluate_cache(head, c, ks=(3, 1))
+    assert r["num_samples"] == 12
+    assert set(r["first_stage"]) >= {"minADE", "minFDE", "MR", "brier_minFDE", "k=1"}
+    # the first stage's numbers are the metrics of the cached proposals
+    from trnet.metrics import evaluate
+
+    b = next(c.batches(12))
+    tm = b.proposals.target_mask
+    want = evaluate(b.proposals.trajectories[tm], b.proposals.scores[tm], b.future[tm], k=3)
+    assert abs(r["first_stage"]["minFDE"] - want["minFDE"]) < 1e-9
+    assert "minFDE" in jobs.format_table(r)
