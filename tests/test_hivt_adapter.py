@@ -10,16 +10,22 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
-
-from trnet.adapter import resolve_adapter
-from trnet.adapters.hivt import (HiVT, HiVTAdapter, build_from_batch, build_scene, build_scenes,
-                                 hivt_training_loss)
+from trnet.adapters.hivt import (
+    HiVT,
+    HiVTAdapter,
+    build_from_batch,
+    build_scene,
+    build_scenes,
+    hivt_training_loss,
+)
 from trnet.adapters.hivt.decoder import MLPDecoder
 from trnet.adapters.hivt.graph import rotation_matrices
 from trnet.adapters.hivt.synthetic import synthetic_scene, transformed
+
+from trnet.adapter import resolve_adapter
 from trnet.data.batch import collate
 from trnet.point_types import ROAD_CENTERLINE
-from trnet.types import Proposals, SceneContext
+from trnet.types import Proposals
 
 torch.set_num_threads(1)
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -153,9 +159,8 @@ def test_perfect_predictor_lands_on_the_ground_truth(path: str) -> None:
     future, mask = adapter.targets(batch, fake)
     assert same(snapshot(batch), before)  # the fake's in-place writes hit a private copy
     m = mask & props.agent_mask[:, :, None]
-    if path == "native":
-        # HiVT pads the future of agents with fewer than 2 past steps
-        m &= ~build_scenes(sc)["padding_mask"][:, 20:].new_zeros(1).bool()
+    if path == "batch":  # HiVT predicts nothing (y = 0) for agents with fewer than 2 past steps
+        m &= (batch.history_mask.sum(-1) >= 2)[:, :, None]
     assert int(m.sum()) > 100
     for k in range(6):
         torch.testing.assert_close(props.trajectories[:, :, k][m], future[m], atol=2e-4, rtol=0)
@@ -366,7 +371,7 @@ def test_builder_on_real_av1(with_map: bool, port: HiVT) -> None:
             assert bool(torch.all(torch.linalg.vector_norm(d["lane_vectors"], dim=-1) <= 2.0 + 1e-3))
         else:
             assert d["lane_vectors"].shape[0] == 0
-    props, ctx = HiVTAdapter()(port, build_scenes(sc))
+    props, _ = HiVTAdapter()(port, build_scenes(sc))
     props.validate()
     assert props.target_mask.sum().item() == len(sc)
     # the trnet batch path on the same files

@@ -10,11 +10,20 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
-
-from trnet.adapters.hivt import (CheckpointError, HiVT, HiVTConfig, build_scene, build_scenes,
-                                 collate_inputs, config_from_state_dict, hivt_loss,
-                                 hivt_training_loss, load_official_checkpoint, load_safetensors,
-                                 save_safetensors)
+from trnet.adapters.hivt import (
+    CheckpointError,
+    HiVT,
+    HiVTConfig,
+    build_scene,
+    build_scenes,
+    collate_inputs,
+    config_from_state_dict,
+    hivt_loss,
+    hivt_training_loss,
+    load_official_checkpoint,
+    load_safetensors,
+    save_safetensors,
+)
 from trnet.adapters.hivt.graph import rotation_matrices, scatter_sum, segment_softmax
 from trnet.adapters.hivt.synthetic import synthetic_scene
 

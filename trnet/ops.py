@@ -163,36 +163,35 @@ def _tube_mask_grouped(traj: Tensor, pts: Tensor, pmask: Tensor, radius: float,
     flat_traj = traj.reshape(G * T, F, 2)
     out_flat = out.view(G * T, L)
 
-    # 3. candidates, chunk by chunk
+    # 3. candidates: each (trajectory, strip) pair is one contiguous run of sorted points, so a
+    # chunk of pairs (sorted by run length, to keep padding low) is one dense [pairs, run] block.
     r2 = r * r
-    cum = torch.cumsum(length, 0)
-    total = int(cum[-1]) if cum.numel() else 0
-    budget = max(1, CHUNK_ELEMENTS // max(1, W))
-    lo_pair = 0
-    while lo_pair < length.numel() and total:
-        base = int(cum[lo_pair - 1]) if lo_pair else 0
-        hi_pair = int(torch.searchsorted(cum, torch.tensor(base + budget, device=dev,
-                                                           dtype=cum.dtype), right=True))
-        hi_pair = max(hi_pair, lo_pair + 1)
-        ln = length[lo_pair:hi_pair]
-        k = int(ln.sum())
-        if k:
-            pair = torch.arange(lo_pair, hi_pair, device=dev).repeat_interleave(ln)
-            offs = torch.cumsum(ln, 0) - ln
-            idx = start[pair] + torch.arange(k, device=dev) - offs[pair - lo_pair]
-            tj = traj_of_pair[pair]
-            pt = spts[idx]  # [K,2]
-            d2 = (centres[tj] - pt[:, None]).square_().sum(-1)  # [K,W]
-            rr = rad[tj]
-            inner = (r - rr).clamp(min=0)
-            hit = (d2 < inner * inner).any(1)
-            maybe = (d2 < (r + rr).square()).any(1) & ~hit
-            mi = maybe.nonzero().squeeze(1)
-            if mi.numel():
-                diff = flat_traj[tj[mi]] - pt[mi, None]  # [K',F,2]
-                hit[mi] = diff.square_().sum(-1).amin(1) < r2
-            out_flat[tj[hit], sl[idx[hit]]] = True
-        lo_pair = hi_pair
+    order_p = length.argsort(descending=True)
+    length_s = length[order_p]
+    n_live = int((length_s > 0).sum())
+    n_pts = spts.shape[0]
+    k0 = 0
+    while k0 < n_live:
+        run = int(length_s[k0])
+        k1 = min(n_live, k0 + max(1, CHUNK_ELEMENTS // max(1, run * W)))
+        sel = order_p[k0:k1]
+        ar = torch.arange(run, device=dev)
+        idx = (start[sel, None] + ar).clamp_(max=n_pts - 1)  # [Pc,run]
+        live = ar < length[sel, None]
+        tj = traj_of_pair[sel]  # [Pc]
+        pt = spts[idx]  # [Pc,run,2]
+        d2 = (pt[:, :, None] - centres[tj][:, None]).square_().sum(-1)  # [Pc,run,W]
+        rr = rad[tj][:, None]  # [Pc,1,W]
+        inner = (r - rr).clamp(min=0)
+        hit = (d2 < inner * inner).any(-1) & live
+        maybe = (d2 < (r + rr).square()).any(-1) & live & ~hit
+        mp, mr = maybe.nonzero(as_tuple=True)
+        if mp.numel():
+            diff = flat_traj[tj[mp]] - pt[mp, mr][:, None]  # [K',F,2]
+            hit[mp, mr] = diff.square_().sum(-1).amin(1) < r2
+        hp, hr = hit.nonzero(as_tuple=True)
+        out_flat[tj[hp], sl[idx[hp, hr]]] = True
+        k0 = k1
     return out
 
 

@@ -13,18 +13,40 @@ adapter.
 """
 
 from trnet.adapters.hivt.adapter import HiVTAdapter, HiVTInputs
-from trnet.adapters.hivt.builder import (build_from_batch, build_scene, build_scenes,
-                                         collate_inputs, padded_layout, to_padded)
-from trnet.adapters.hivt.checkpoint import (CheckpointError, config_from_state_dict,
-                                            load_official_checkpoint, load_safetensors,
-                                            save_safetensors)
+from trnet.adapters.hivt.builder import (
+                                         build_from_batch,
+                                         build_scene,
+                                         build_scenes,
+                                         collate_inputs,
+                                         padded_layout,
+                                         to_padded,
+)
+from trnet.adapters.hivt.checkpoint import (
+                                         CheckpointError,
+                                         config_from_state_dict,
+                                         load_official_checkpoint,
+                                         load_safetensors,
+                                         save_safetensors,
+)
 from trnet.adapters.hivt.loss import hivt_loss, hivt_training_loss
 from trnet.adapters.hivt.model import HiVT, HiVTConfig
 
 __all__ = [
-    "HiVT", "HiVTConfig", "HiVTAdapter", "HiVTInputs",
-    "load_official_checkpoint", "save_safetensors", "load_safetensors", "CheckpointError",
-    "config_from_state_dict",
-    "build_scene", "build_scenes", "collate_inputs", "build_from_batch", "padded_layout",
-    "to_padded", "hivt_loss", "hivt_training_loss",
+                                         "CheckpointError",
+                                         "HiVT",
+                                         "HiVTAdapter",
+                                         "HiVTConfig",
+                                         "HiVTInputs",
+                                         "build_from_batch",
+                                         "build_scene",
+                                         "build_scenes",
+                                         "collate_inputs",
+                                         "config_from_state_dict",
+                                         "hivt_loss",
+                                         "hivt_training_loss",
+                                         "load_official_checkpoint",
+                                         "load_safetensors",
+                                         "padded_layout",
+                                         "save_safetensors",
+                                         "to_padded",
 ]

@@ -27,12 +27,16 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-
-from trnet.adapters.hivt.builder import (DEFAULT_LANE_TYPES, build_from_batch, padded_layout,
-                                         to_padded)
+from trnet.adapters.hivt.builder import (
+    DEFAULT_LANE_TYPES,
+    build_from_batch,
+    padded_layout,
+    to_padded,
+)
 from trnet.adapters.hivt.graph import rotation_matrices
 from trnet.adapters.hivt.inputs import get_field
 from trnet.adapters.hivt.loss import hivt_training_loss
+
 from trnet.point_types import LANE_CENTERLINE
 from trnet.types import Proposals, SceneContext
 
@@ -109,7 +113,7 @@ class HiVTAdapter:
         """``feature_dim``, ``num_modes`` and ``horizon`` read off the decoder."""
         dec = predictor.decoder
         first = dec.aggr_embed[0] if isinstance(dec.aggr_embed, nn.Sequential) else None
-        D = getattr(first, "out_features", None) or getattr(dec, "hidden_size")
+        D = getattr(first, "out_features", None) or dec.hidden_size
         return {"feature_dim": int(D), "num_modes": int(dec.num_modes),
                 "horizon": int(dec.future_steps)}
 
@@ -134,7 +138,7 @@ class HiVTAdapter:
 
     # --- the call ----------------------------------------------------------------------------
     def __call__(self, predictor: nn.Module, batch: Any) -> tuple[Proposals, SceneContext]:
-        T, H, _ = self._sizes(predictor)
+        T, _, _ = self._sizes(predictor)
         inp = self.inputs(predictor, batch)
         run_copy = HiVTInputs({k: _clone(v) for k, v in inp.items()})
         captured: list[Tensor] = []
@@ -166,6 +170,15 @@ class HiVTAdapter:
                              f"{theta.numel()}")
         return theta.to(inp["x"].device)
 
+    @staticmethod
+    def _scene_offset(inp: Mapping[str, Any]) -> Tensor:
+        """``[B,2]`` the translation added after rotating back (``scene_offset``; 0 when
+        absent: the scene frame of HiVT inputs is their source frame translated by ``origin``)."""
+        _, _, B, _ = padded_layout(inp)
+        off = get_field(inp, "scene_offset")
+        x = inp["x"]
+        return x.new_zeros(B, 2) if off is None else off.to(x).view(B, 2)
+
     def _proposals(self, inp: HiVTInputs, y_hat: Tensor, pi: Tensor, features: Tensor, T: int,
                    batch: Any, agent_frames: bool) -> Proposals:
         """Everything into the scene frame: a HiVT-frame row vector ``p`` of scene ``b`` is
@@ -178,8 +191,9 @@ class HiVTAdapter:
         if agent_frames:
             loc = torch.einsum("nmhc,ndc->nmhd", loc, rotation_matrices(inp["rotate_angles"]))
         loc = loc + now[:, None, None, :]
-        traj = torch.einsum("nmhc,ndc->nmhd", loc, scene_rot)
-        origins = torch.einsum("nc,ndc->nd", now, scene_rot)
+        offset = self._scene_offset(inp)[bidx]
+        traj = torch.einsum("nmhc,ndc->nmhd", loc, scene_rot) + offset[:, None, None, :]
+        origins = torch.einsum("nc,ndc->nd", now, scene_rot) + offset
         headings = _wrap(inp["rotate_angles"] + theta_n)
         observed_now = ~inp["padding_mask"][:, T - 1]
         agent_mask = to_padded(observed_now, bidx, slot, B, n_pad, False)
@@ -225,7 +239,7 @@ class HiVTAdapter:
         if pts.shape[0] == 0:
             return SceneContext.empty(B, device=now.device)
         scene_rot = rotation_matrices(self._scene_theta(inp))[scene_of]
-        pts = torch.einsum("lc,ldc->ld", pts, scene_rot)
+        pts = torch.einsum("lc,ldc->ld", pts, scene_rot) + self._scene_offset(inp)[scene_of]
         return SceneContext.from_list([pts[scene_of == b] for b in range(B)],
                                       [types[scene_of == b] for b in range(B)])
 
@@ -245,6 +259,7 @@ class HiVTAdapter:
         scene_rot = rotation_matrices(self._scene_theta(inp)[bidx])
         now = inp["positions"][:, T - 1]
         fut = torch.einsum("nhc,ndc->nhd", y + now[:, None, :], scene_rot)
+        fut = fut + self._scene_offset(inp)[bidx][:, None, :]
         mask = ~inp["padding_mask"][:, T:]
         return to_padded(fut, bidx, slot, B, n_pad), to_padded(mask, bidx, slot, B, n_pad, False)
 

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
-
 from trnet.adapters.hivt.graph import scatter_sum, segment_softmax
 
 

@@ -34,13 +34,14 @@ agent's index in the padded ``[B,N_pad,...]`` layout (see :func:`to_padded`).
 from __future__ import annotations
 
 from collections import Counter
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor
-
 from trnet.adapters.hivt.inputs import empty_lanes
+
 from trnet.point_types import LANE_CENTERLINE, ROAD_CENTERLINE
 
 DEFAULT_LANE_TYPES = (LANE_CENTERLINE, ROAD_CENTERLINE)
@@ -107,7 +108,7 @@ def lane_segments(polylines: Sequence[np.ndarray], types: Sequence[int],
     ``[L]``. Polylines of other types and single-point polylines are counted in ``report``.
     """
     starts, vecs, kinds = [], [], []
-    allowed = set(int(t) for t in lane_types)
+    allowed = {int(t) for t in lane_types}
     for poly, kind in zip(polylines, types):
         p = np.asarray(poly).reshape(-1, 2)
         if int(kind) not in allowed:
@@ -341,58 +342,86 @@ def build_from_batch(batch: Any, historical_steps: int = 20, future_steps: int =
                      local_radius: float = 50.0,
                      lane_types: Sequence[int] = DEFAULT_LANE_TYPES,
                      max_segment: float = 10.0) -> dict[str, Any]:
-    """HiVT's inputs for a padded :class:`trnet.data.scene.Batch`, in the batch frame.
+    """HiVT's inputs for a padded :class:`trnet.data.scene.Batch`.
 
     Nodes are the batch's valid agents (``agent_mask``), scene by scene in slot order, so
-    ``slot`` maps them back to ``[B,N]`` exactly. The frame is the batch frame itself (HiVT is
-    invariant to it): ``origin`` 0 and ``theta`` 0 for every scene. The history is right-aligned
+    ``slot`` maps them back to ``[B,N]`` exactly. Each scene is centred on its first target and
+    rotated by that target's heading (its last displacement), as :func:`build_scene` does, so
+    that HiVT's arbitrary conventions (heading 0 for an agent seen once or standing still) do
+    not depend on the batch frame's axes. ``origin`` ``[B,2]`` and ``theta`` ``[B]`` are given
+    in the batch frame and ``scene_offset`` = ``origin``: a HiVT position ``p`` of scene ``b``
+    is ``p @ R(theta_b)^T + scene_offset_b`` in the batch frame. The history is right-aligned
     to ``historical_steps`` (cut or padded at the front) and the future cut or padded to
     ``future_steps``.
 
-    Lanes come from ``batch.windows[b].map_polylines`` (already in the batch frame). A batch
-    built by hand without ``windows`` has only ``batch.scene``'s points: consecutive valid
-    points of the same lane type at most ``max_segment`` metres apart are taken as one
-    polyline's segments (counted in ``report["lane_segments_from_points"]``).
+    Lanes come from ``batch.windows[b].map_polylines`` (in the batch frame). A batch built by
+    hand without ``windows`` has only ``batch.scene``'s points: consecutive valid points of the
+    same lane type at most ``max_segment`` metres apart are taken as one polyline's segments
+    (counted in ``report["lane_segments_from_points"]``).
     """
     T, H = historical_steps, future_steps
-    hist, hmask = batch.history, batch.history_mask
-    fut, fmask = batch.future, batch.future_mask
-    B, N, P, _ = hist.shape
-    hist, hmask = _fit_steps(hist, hmask, T, front=True)
-    fut, fmask = _fit_steps(fut, fmask, H, front=False)
-    positions = torch.cat((hist, fut), dim=2)
-    valid = torch.cat((hmask, fmask), dim=2) & batch.agent_mask[:, :, None]
+    hist, hmask = _fit_steps(batch.history, batch.history_mask, T, front=True)
+    fut, fmask = _fit_steps(batch.future, batch.future_mask, H, front=False)
+    B, N = batch.agent_mask.shape
+    positions = torch.cat((hist, fut), dim=2).detach().cpu().double().numpy()
+    valid = (torch.cat((hmask, fmask), dim=2) & batch.agent_mask[:, :, None]).cpu().numpy()
+    headings = batch.headings.detach().cpu().double().numpy()
     report: Counter = Counter()
     windows = getattr(batch, "windows", None)
     per_scene = []
     for b in range(B):
-        slots = batch.agent_mask[b].nonzero().flatten()
-        fields = agent_fields(positions[b, slots].float(), valid[b, slots], T)
-        n = int(slots.numel())
+        slots = batch.agent_mask[b].nonzero().flatten().cpu()
+        sl = slots.numpy()
+        targets = batch.target_mask[b].cpu()[slots].nonzero().flatten()
+        ci = int(sl[int(targets[0])]) if len(targets) else (int(sl[0]) if len(sl) else -1)
+        if ci >= 0 and valid[b, ci, T - 1]:
+            origin, theta = _centre(positions[b, ci], valid[b, ci], T, float(headings[b, ci]))
+        else:
+            origin, theta = np.zeros(2), 0.0
+        to_local = _frame_change(origin, theta, False)
+        fields = agent_fields(to_local(positions[b, sl]), torch.from_numpy(valid[b, sl]), T)
         if windows is not None:
             w = windows[b]
-            starts, vecs, kinds = lane_segments(w.map_polylines, w.map_types, lane_types, report)
+            polys, kinds_in = [to_local(q) for q in w.map_polylines], w.map_types
+            starts, vecs, kinds = lane_segments(polys, kinds_in, lane_types, report)
         else:
             starts, vecs, kinds = _segments_from_context(batch.scene, b, lane_types, max_segment,
                                                          report)
+            if len(starts):
+                starts = to_local(starts).numpy()
+                vecs = to_local(vecs + origin).numpy()
         now = ~fields["padding_mask"][:, T - 1]
-        dtype = fields["positions"].dtype
-        lanes = lane_fields(torch.as_tensor(starts, dtype=dtype),
-                            torch.as_tensor(vecs, dtype=dtype), torch.as_tensor(kinds),
-                            fields["positions"][:, T - 1], now, local_radius, report)
-        tmask = batch.target_mask[b, slots]
-        targets = tmask.nonzero().flatten()
+        lanes = lane_fields(torch.as_tensor(starts).float(), torch.as_tensor(vecs).float(),
+                            torch.as_tensor(kinds), fields["positions"][:, T - 1], now,
+                            local_radius, report)
+        n = int(slots.numel())
         per_scene.append({
             **fields, "edge_index": full_edge_index(n), "num_nodes": n, **lanes,
             "seq_id": batch.scene_ids[b], "agent_index": int(targets[0]) if len(targets) else -1,
             "av_index": -1, "city": getattr(windows[b], "city", None) if windows else None,
-            "origin": torch.zeros(1, 2), "theta": torch.tensor(0.0),
+            "origin": torch.tensor(origin, dtype=torch.float32).view(1, 2),
+            "theta": torch.tensor(theta, dtype=torch.float32),
             "scene_agent_index": slots, "slot": slots, "target_nodes": targets,
         })
     out = collate_inputs(per_scene)
+    out["scene_offset"] = out["origin"].clone()
     out["report"] = dict(report)
     out["num_slots"] = N
-    return out
+    device = batch.history.device
+    return {k: (v.to(device) if isinstance(v, Tensor) else v) for k, v in out.items()}
+
+
+def _centre(track: np.ndarray, valid: np.ndarray, T: int, heading: float) -> tuple[np.ndarray,
+                                                                                      float]:
+    """``(origin [2], theta)`` of a centring agent: its position at step ``T-1`` and the
+    direction of its last displacement between observed historical steps (``heading`` when it
+    has none)."""
+    origin = np.asarray(track[T - 1], np.float64).copy()
+    seen = np.nonzero(valid[:T])[0]
+    d = track[seen[-1]] - track[seen[-2]] if len(seen) >= 2 else np.zeros(2)
+    if np.hypot(*d) > 0:
+        return origin, float(np.arctan2(d[1], d[0]))
+    return origin, float(heading)
 
 
 def _fit_steps(x: Tensor, mask: Tensor, steps: int, front: bool) -> tuple[Tensor, Tensor]:

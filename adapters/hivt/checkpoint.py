@@ -13,13 +13,12 @@ import json
 import os
 import re
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import torch
 from torch import Tensor
-
 from trnet.adapters.hivt.model import HiVT, HiVTConfig
 
 CONFIG_KEY = "hivt_config"

@@ -6,7 +6,6 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-
 from trnet.adapters.hivt.embedding import init_hivt_weights
 
 

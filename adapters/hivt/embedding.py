@@ -7,7 +7,7 @@ checkpoint's keys such as ``center_embed.embed.3.weight`` land on the same layer
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import torch
 from torch import Tensor, nn

@@ -6,10 +6,12 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
-
 from trnet.adapters.hivt.attention import GatedAttentionBlock
-from trnet.adapters.hivt.embedding import (MultipleInputEmbedding, SingleInputEmbedding,
-                                           init_hivt_weights)
+from trnet.adapters.hivt.embedding import (
+    MultipleInputEmbedding,
+    SingleInputEmbedding,
+    init_hivt_weights,
+)
 from trnet.adapters.hivt.graph import pair_mask, rotate
 
 

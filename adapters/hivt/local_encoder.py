@@ -9,10 +9,14 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
-
 from trnet.adapters.hivt.attention import GatedAttentionBlock
-from trnet.adapters.hivt.embedding import (MultipleInputEmbedding, SingleInputEmbedding,
-                                           attention_init_, init_hivt_weights, token)
+from trnet.adapters.hivt.embedding import (
+    MultipleInputEmbedding,
+    SingleInputEmbedding,
+    attention_init_,
+    init_hivt_weights,
+    token,
+)
 from trnet.adapters.hivt.graph import pair_mask, rotate
 
 

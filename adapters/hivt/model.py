@@ -12,9 +12,7 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
-import torch
 from torch import Tensor, nn
-
 from trnet.adapters.hivt.decoder import MLPDecoder
 from trnet.adapters.hivt.global_interactor import GlobalInteractor
 from trnet.adapters.hivt.graph import rotation_matrices
@@ -42,7 +40,7 @@ class HiVTConfig:
     parallel: bool = False
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "HiVTConfig":
+    def from_dict(cls, d: dict[str, Any]) -> HiVTConfig:
         """Pick the known keys (an official ``hyper_parameters`` dict has many more)."""
         defaults = cls()
         kw = {}
