@@ -168,3 +168,26 @@ def test_type_map_covers_every_av2_type():
     from av2.datasets.motion_forecasting.data_schema import ObjectType
 
     assert {t.value for t in ObjectType} == set(av2_reader.TYPE_MAP)
+
+
+@needs_data
+def test_cli_converts_to_the_store(scene, tmp_path, capsys):
+    import argparse
+
+    from trnet.data.cli import add_data_parser
+    from trnet.data.store import load_scenes_dir
+
+    parser = argparse.ArgumentParser(prog="trnet")
+    add_data_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(["data", "av2", str(DATA), "--out", str(tmp_path / "out"),
+                              "--no-progress"])
+    assert args.func(args) == 0
+    loaded = load_scenes_dir(tmp_path / "out")
+    back = (loaded[0] if isinstance(loaded, tuple) else loaded)[0]
+    np.testing.assert_array_equal(back.positions, scene.positions)
+    assert back.scene_id == scene.scene_id
+    (tmp_path / "empty").mkdir()
+    args = parser.parse_args(["data", "av2", str(tmp_path / "empty"), "--out",
+                              str(tmp_path / "none"), "--no-progress"])
+    assert args.func(args) == 1 and not (tmp_path / "none").exists()
+    assert "nothing written" in capsys.readouterr().out
