@@ -299,3 +299,15 @@ def test_seed_reproduces_and_leaves_global_random_state_alone():
 def test_rejects_non_pgp_predictor():
     with pytest.raises(TypeError, match="PGP model"):
         PGPAdapter()(nn.Linear(2, 2), pgp_batch())
+
+
+def test_trnet_wrap_picks_the_pgp_adapter_and_infers_sizes():
+    from trnet.model import TRNet
+    port = small_pgp()
+    two = TRNet.wrap(port)
+    assert isinstance(two.adapter, PGPAdapter)
+    cfg = two.trnet.config
+    assert (cfg.feature_dim, cfg.num_modes, cfg.horizon) == (128, 10, 12)
+    with torch.no_grad():
+        refined = two(pgp_batch(seed=7))
+    assert refined.trajectories.shape == (2, 3, 10, 12, 2)

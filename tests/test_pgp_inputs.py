@@ -191,11 +191,11 @@ def test_builder_is_rotation_equivariant():
     b = build_sample(hand_scene(yaw=2.9), 0)
     assert np.allclose(a.target, b.target, atol=1e-3)
     assert np.allclose(a.future, b.future, atol=1e-3)
-    na = sorted((n[:, :3].round(3).tolist() for n in a.graph.nodes))
-    nb = sorted((n[:, :3].round(3).tolist() for n in b.graph.nodes))
-    assert len(na) == len(nb)
-    for x, y in zip(na, nb):
-        assert np.allclose(x, y, atol=2e-3)
+    assert a.graph.num_nodes == b.graph.num_nodes
+    for x, y in zip(a.graph.nodes, b.graph.nodes):
+        assert np.allclose(x[:, :2], y[:, :2], atol=2e-3)
+        assert np.allclose(np.angle(np.exp(1j * (x[:, 2] - y[:, 2]))), 0, atol=1e-4)
+    assert a.graph.succ == b.graph.succ and a.graph.prox == b.graph.prox
 
 
 def test_collate_offsets_goals_and_agent_node_quirk():
@@ -296,9 +296,8 @@ def test_builder_on_real_scenarionet_window(nuscenes_dir):
         assert torch.isfinite(v).all()
     # rotation check on real data: moving vehicle targets go forward (+y) in their own frame
     t_rows = [r for r, (b, n) in enumerate(pb.rows.tolist()) if bool(pb.target_mask[b, n])]
-    gt = pb.ground_truth["traj"][t_rows, -1]
-    assert (gt[:, 1] > 2.0).float().mean() > 0.8
-    assert (gt[:, 1].abs() > gt[:, 0].abs()).float().mean() > 0.8
+    first = pb.ground_truth["traj"][t_rows, 0]           # 0.5 s ahead: along the heading
+    assert (first[:, 1] > 0.3).all() and (first[:, 0].abs() < 0.3 * first[:, 1]).all()
     # ... and start on a lane heading their way
     init_yaw = []
     feats = x["map_representation"]["lane_node_feats"]

@@ -72,13 +72,15 @@ class AAEncoder(GatedAttentionBlock):
         if rotate_mat is not None:
             r_i = rotate_mat[i]
             x_j, rel_ij = rotate(x_j, r_i), rotate(rel_ij, r_i)
-        nbr = self.nbr_embed([x_j, rel_ij])  # [E',D]
+
+        def key_value(sl: slice) -> tuple[Tensor, Tensor]:
+            nbr = self.nbr_embed([x_j[sl], rel_ij[sl]])
+            return self.heads(self.lin_k(nbr)), self.heads(self.lin_v(nbr))
+
         target = t_idx * N + i  # flat (t, i)
         flat = center.reshape(T * N, -1)
         h = self.norm1(flat)
-        query = self.heads(self.lin_q(h)).index_select(0, target)
-        messages = self.aggregate(query, self.heads(self.lin_k(nbr)), self.heads(self.lin_v(nbr)),
-                                  target, T * N)
+        messages = self.aggregate_chunked(self.heads(self.lin_q(h)), target, key_value, T * N)
         out = self.finish(flat, self.gated_update(messages, h))
         return out.view(T, N, -1)
 
@@ -212,15 +214,19 @@ class ALEncoder(GatedAttentionBlock):
         if rotate_mat is not None:
             r_i = rotate_mat.index_select(0, actor)
             x_j, edge_attr = rotate(x_j, r_i), rotate(edge_attr, r_i)
-        categorical = [self.is_intersection_embed[is_intersections.long()[lane]],
-                       self.turn_direction_embed[turn_directions.long()[lane]],
-                       self.traffic_control_embed[traffic_controls.long()[lane]]]
-        nbr = self.lane_embed([x_j, edge_attr], categorical)
+        attrs = (is_intersections.long()[lane], turn_directions.long()[lane],
+                 traffic_controls.long()[lane])
+
+        def key_value(sl: slice) -> tuple[Tensor, Tensor]:
+            categorical = [self.is_intersection_embed[attrs[0][sl]],
+                           self.turn_direction_embed[attrs[1][sl]],
+                           self.traffic_control_embed[attrs[2][sl]]]
+            nbr = self.lane_embed([x_j[sl], edge_attr[sl]], categorical)
+            return self.heads(self.lin_k(nbr)), self.heads(self.lin_v(nbr))
+
         h = self.norm1(actors)
-        N = actors.shape[0]
-        query = self.heads(self.lin_q(h)).index_select(0, actor)
-        messages = self.aggregate(query, self.heads(self.lin_k(nbr)), self.heads(self.lin_v(nbr)),
-                                  actor, N)
+        messages = self.aggregate_chunked(self.heads(self.lin_q(h)), actor, key_value,
+                                          actors.shape[0])
         return self.finish(actors, self.gated_update(messages, h))
 
 

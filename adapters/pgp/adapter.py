@@ -172,6 +172,17 @@ class PGPAdapter:
     def matches(predictor: Any) -> bool:
         return is_pgp_like(predictor)
 
+    @staticmethod
+    def config_hint(predictor: nn.Module) -> dict[str, int] | None:
+        """TRNet sizes read off the decoder: ``feature_dim`` (hidden size), ``num_modes``
+        (clusters), ``horizon`` (output steps)."""
+        if not is_pgp_like(predictor):
+            return None
+        dec = predictor.decoder
+        horizon = getattr(dec, "op_len", dec.op_traj.out_features // 2)
+        return {"feature_dim": int(dec.hidden.out_features), "num_modes": int(dec.num_clusters),
+                "horizon": int(horizon)}
+
     # --- the protocol ---------------------------------------------------------------------------
     def prepare(self, batch: Batch | Sequence[Scene] | PGPBatch) -> PGPBatch:
         """PGP inputs for ``batch`` (a :class:`PGPBatch` is returned as is)."""

@@ -159,6 +159,7 @@ def build_pgp_batch(batch: Batch | Sequence[Scene], config: PGPInputConfig = PGP
         raise ValueError("build_pgp_batch: no agent to predict (check agent_types)")
     inputs, gt = collate_pgp(samples, max_nodes=max_nodes, max_edges=max_edges,
                              max_vehicles=max_vehicles, max_pedestrians=max_pedestrians,
+                             max_poses=config.polyline_length,
                              agent_node_dist=config.agent_node_dist, dtype=dtype)
     row_t = torch.as_tensor(rows, dtype=torch.long)
     stats["rows"] = len(samples)

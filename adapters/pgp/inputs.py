@@ -394,12 +394,14 @@ def _check_size(name: str, need: int, fixed: int | None) -> int:
 
 def collate_pgp(samples: list[PGPSample], *, max_nodes: int | None = None,
                 max_edges: int | None = None, max_vehicles: int | None = None,
-                max_pedestrians: int | None = None, agent_node_dist: float = 10.0,
+                max_pedestrians: int | None = None, max_poses: int = 20,
+                agent_node_dist: float = 10.0,
                 dtype: torch.dtype = torch.float32) -> tuple[dict, dict]:
     """Pad samples into PGP's batched ``inputs`` and ``ground_truth`` dictionaries.
 
     Sizes default to the batch maxima (at least 1 node, 1 vehicle and 1 pedestrian slot, so that
-    every tensor is non-empty as in the official arrays). Terminal edges and goal states are
+    every tensor is non-empty as in the official arrays); nodes are padded to ``max_poses``
+    (``polyline_length``) poses as in the official arrays. Terminal edges and goal states are
     numbered against the padded node count ``N`` (node ``i``'s goal is ``N + i``).
 
     Returns ``(inputs, ground_truth)``: ``inputs`` as the official ``PredictionModel`` takes it,
@@ -413,7 +415,8 @@ def collate_pgp(samples: list[PGPSample], *, max_nodes: int | None = None,
     V = _check_size("max_vehicles", max(1, max(len(s.vehicles) for s in samples)), max_vehicles)
     Q = _check_size("max_pedestrians", max(1, max(len(s.pedestrians) for s in samples)),
                     max_pedestrians)
-    P = max(max(len(nd) for nd in s.graph.nodes) for s in samples)
+    P = _check_size("max_poses", max(max(len(nd) for nd in s.graph.nodes) for s in samples),
+                    max_poses)
     rows = samples[0].target.shape[0]
     H = len(samples[0].node_seq)
     F = len(samples[0].future)

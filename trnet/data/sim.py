@@ -404,6 +404,14 @@ def simulate_episode(
     reset_seed, rng = episode_seeds(seed, name, episode)
     _restore_vehicle_class_defaults()
     env.reset(seed=reset_seed)
+    if traffic.config.get("neighbour_vehicles_connected_lanes") and not hasattr(
+        env.unwrapped.road, "neighbour_vehicles_connected_lanes"
+    ):
+        warnings.warn(
+            f"highway-env {getattr(highway_env, '__version__', '?')} has no "
+            "neighbour_vehicles_connected_lanes (tested with 1.12.1): expect more rear-end crashes",
+            stacklevel=2,
+        )
     ep = _Episode(env, traffic, rng, opts.substeps, opts.ego)
     ep.populate()
     for _ in range(round(opts.warmup / DT)):

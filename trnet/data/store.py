@@ -37,29 +37,17 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
+from trnet.checkpoint import atomic_write
 from trnet.data.scene import Scene, SkipReport
 
 FORMAT = "trnet-scenes"
 VERSION = 1
 INDEX = "index.json"
-
-
-def _atomic_write(path: Path, write) -> None:  # type: ignore[no-untyped-def]
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _check_meta(scene: Scene) -> None:
@@ -134,7 +122,7 @@ def save_scenes(scenes: list[Scene], directory: str | os.PathLike, scenes_per_sh
         chunk = list(scenes[start:start + scenes_per_shard])
         name = f"shard-{k:05d}.safetensors"
         arrays = _shard_arrays(chunk)
-        _atomic_write(d / name, lambda tmp, a=arrays: save_file(a, tmp, metadata={
+        atomic_write(d / name, lambda tmp, a=arrays: save_file(a, tmp, metadata={
             "format": FORMAT, "version": str(VERSION)}))
         shards.append(name)
         for row, s in enumerate(chunk):
@@ -146,7 +134,7 @@ def save_scenes(scenes: list[Scene], directory: str | os.PathLike, scenes_per_sh
     index = {"format": FORMAT, "version": VERSION, "num_scenes": len(scenes), "shards": shards,
              "scenes": entries}
     text = json.dumps(index, allow_nan=False)
-    _atomic_write(d / INDEX, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    atomic_write(d / INDEX, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
     return d / INDEX
 
 
