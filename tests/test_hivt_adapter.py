@@ -395,3 +395,23 @@ def test_current_agents_follow_the_trnet_collate_order() -> None:
         hist = d["positions"][:, :20] @ rotation_matrices(d["theta"]).T  # back to source axes
         got = torch.where(batch.history_mask[b, :n, :, None], batch.history[b, :n], 0)
         torch.testing.assert_close(hist, got, atol=2e-3, rtol=0)
+
+
+def test_batch_without_windows_takes_lanes_from_the_map_points(port: HiVT) -> None:
+    batch = collate(scenes(), 20, 30)
+    with_windows = build_from_batch(batch)
+    bare = dataclasses.replace(batch, windows=None)
+    from_points = build_from_batch(bare)
+    assert from_points["report"]["lane_segments_from_points"] > 0
+
+    def segments(d):
+        R = rotation_matrices(d["theta"])[d["lane_batch"]]
+        start = torch.einsum("lc,ldc->ld", d["lane_positions"], R) + d["origin"][d["lane_batch"]]
+        vec = torch.einsum("lc,ldc->ld", d["lane_vectors"], R)
+        return {(int(b), *torch.round(s * 100).int().tolist(), *torch.round(v * 100).int().tolist())
+                for b, s, v in zip(d["lane_batch"], start, vec)}
+
+    # every true road segment is found; the extra ones join the end of a road to the next
+    assert segments(with_windows) <= segments(from_points)
+    props, _ = HiVTAdapter()(port, bare)
+    props.validate()

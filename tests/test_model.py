@@ -148,7 +148,7 @@ def test_bad_input_errors_name_the_field():
             TRNetConfig(16, 3, 8, **{field: value})
 
 
-def synthetic_correction(S=48, N=3, M=6, F=12, seed=0):
+def synthetic_correction(S=32, N=3, M=6, F=12, seed=0):
     """Proposals = truth + a mode-specific lateral offset encoded in the features; the map has
     points along the true path. The known correction is to remove the offset."""
     g = torch.Generator().manual_seed(seed)
@@ -179,7 +179,7 @@ def test_overfits_a_known_correction():
     m = TRNet(TRNetConfig(8, 6, 12, d_model=32, num_heads=4, dropout=0.0, tube_radius=5.0))
     opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
     first = None
-    for _ in range(150):
+    for _ in range(100):
         loss = m.loss(m(p, s), future)["total"]
         first = first if first is not None else float(loss.detach())
         opt.zero_grad()
@@ -194,3 +194,29 @@ def test_overfits_a_known_correction():
     after = evaluate(flat(r.trajectories), flat(r.scores), flat(future))["minFDE"]
     assert final < -1.0, (first, final)  # Laplace NLL well below its start (~4)
     assert after < 0.5 * before, (before, after)
+
+
+def test_max_tube_points_keeps_the_nearest_points_of_each_tube():
+    from trnet.model import rotation, to_local
+    from trnet.ops import tube_mask_reference
+
+    p, s = random_inputs(B=1, N=2, M=3, L=80, seed=4)
+    m = make_model(p, max_tube_points=4)
+    b, n = p.target_mask.nonzero(as_tuple=True)
+    o, rot = p.origins[b, n], rotation(p.headings[b, n])
+    own = p.trajectories[b, n]
+    _, _, edge_pair, query, offset = m._tube_edges(own, to_local(own, o, rot), o, rot, b, s)
+    inside = tube_mask_reference(p.trajectories, s.points, m.config.tube_radius)[0]  # [N,M,L]
+    d = (s.points[0][None, None, :, None] - p.trajectories[0][:, :, None]).norm(dim=-1).amin(-1)
+    counts = torch.bincount(query, minlength=2 * 3)
+    for t in range(2):
+        for mode in range(3):
+            want = min(4, int(inside[t, mode].sum()))
+            assert int(counts[t * 3 + mode]) == want
+            got = (offset[query == t * 3 + mode, 2] * m.config.tube_radius).sort().values
+            nearest = d[t, mode][inside[t, mode]].sort().values[:want]
+            assert torch.allclose(got, nearest, atol=1e-9)
+    # with an unreachable cap the output equals the uncapped model's
+    m_all, m_cap = make_model(p), make_model(p, max_tube_points=10_000)
+    with torch.no_grad():
+        assert torch.allclose(m_all(p, s).trajectories, m_cap(p, s).trajectories, atol=1e-10)

@@ -8,13 +8,21 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
-
-from trnet.adapter import resolve_adapter
-from trnet.adapters.pgp import (PGP, AggregatorConfig, DecoderConfig, PGPAdapter, PGPConfig,
-                                cluster_features, recover_labels, synthetic_inputs)
+from trnet.adapters.pgp import (
+    PGP,
+    AggregatorConfig,
+    DecoderConfig,
+    PGPAdapter,
+    PGPConfig,
+    cluster_features,
+    recover_labels,
+    synthetic_inputs,
+)
 from trnet.adapters.pgp.batch import PGPBatch
 from trnet.adapters.pgp.decoder import TrajectoryClusterer
 from trnet.adapters.pgp.frames import agent_to_scene, from_agent_frame, to_agent_frame
+
+from trnet.adapter import resolve_adapter
 from trnet.types import SceneContext
 
 S = 60  # samples per agent, small for speed

@@ -6,21 +6,36 @@ import math
 import numpy as np
 import pytest
 import torch
+from trnet.adapters.pgp import (
+    PGP,
+    AggregatorConfig,
+    DecoderConfig,
+    PGPAdapter,
+    PGPConfig,
+    build_pgp_batch,
+    build_sample,
+    collate_pgp,
+    prepare_scene,
+)
+from trnet.adapters.pgp.lanegraph import (
+    LaneGraph,
+    assign_pose_to_node,
+    build_lane_graph,
+    infer_successors,
+    lane_poses,
+    proximal_edges,
+    split_lane,
+    successor_edges,
+    visited_edges,
+)
 
 from trnet import point_types as pt
-from trnet.adapters.pgp import (PGP, AggregatorConfig, DecoderConfig, PGPAdapter, PGPConfig,
-                                PGPInputConfig, build_pgp_batch, build_sample, collate_pgp,
-                                prepare_scene)
-from trnet.adapters.pgp.frames import to_agent_frame
-from trnet.adapters.pgp.lanegraph import (LaneGraph, assign_pose_to_node, build_lane_graph,
-                                          infer_successors, lane_poses, proximal_edges,
-                                          split_lane, successor_edges, visited_edges)
 from trnet.data.scene import Scene
 
 
 def line(p0, p1, step=1.0):
     p0, p1 = np.asarray(p0, float), np.asarray(p1, float)
-    n = int(round(np.linalg.norm(p1 - p0) / step))
+    n = round(np.linalg.norm(p1 - p0) / step)
     return p0 + (p1 - p0) * np.linspace(0, 1, n + 1)[:, None]
 
 
@@ -136,7 +151,7 @@ def test_visited_edges_on_a_straight_road():
 
 
 # --- one scene, by hand -------------------------------------------------------------------------
-def hand_scene(yaw=math.radians(30), speed=10.0):
+def hand_scene(yaw=math.pi / 6, speed=10.0):
     """A straight road along ``yaw``; a target driving on it; a car 20 m ahead; a pedestrian 6 m
     to the target's left; a short-history car. 2 Hz, current index 6 (3 s of past)."""
     T, t = 19, 6
@@ -233,7 +248,7 @@ def test_pgp_batch_from_scenes_runs_the_port():
     cfg = PGPConfig(aggregator=AggregatorConfig(num_samples=40, horizon=5),
                     decoder=DecoderConfig(num_samples=40))
     with torch.no_grad():
-        props, ctx = PGPAdapter(seed=0)(PGP(cfg).eval(), pb)
+        props, _ = PGPAdapter(seed=0)(PGP(cfg).eval(), pb)
     props.validate()
     fut, mask = PGPAdapter().targets(pb)
     assert fut.shape == (1, 4, 12, 2) and bool(mask[0, 0].all())
@@ -310,3 +325,22 @@ def test_builder_on_real_scenarionet_window(nuscenes_dir):
     with torch.no_grad():
         props, ctx = PGPAdapter(seed=0)(PGP(cfg).eval(), batch)
     props.validate(), ctx.validate(batch_size=1)
+
+
+def test_named_first_stage_round_trip(tmp_path):
+    from trnet.adapters.pgp import save_first_stage
+    from trnet.jobs import load_first_stage
+    cfg = PGPConfig(aggregator=AggregatorConfig(num_samples=30, horizon=4),
+                    decoder=DecoderConfig(num_samples=30))
+    save_first_stage(PGP(cfg), tmp_path / "fs", score_source="pgp_probs", seed=3, max_agents=8)
+    first = load_first_stage("pgp", tmp_path / "fs")
+    assert first.adapter.score_source == "pgp_probs" and first.adapter.seed == 3
+    batch = first.make_batch([hand_scene()])        # 2 Hz scene: 3 s past -> 7 steps, 12 future
+    assert batch.history.shape[2] == 7 and batch.future.shape[2] == 12
+    with torch.no_grad():
+        props, _ = first.adapter(first.predictor, batch)
+    props.validate()
+    fut, mask = first.adapter.targets(batch)
+    assert torch.allclose(fut[mask], batch.future[mask])
+    with pytest.raises(ValueError, match="unknown options"):
+        save_first_stage(PGP(cfg), tmp_path / "bad", colour="red")

@@ -8,10 +8,20 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
-from trnet.adapters.pgp import (PGP, AggregatorConfig, ClusteringConfig, DecoderConfig,
-                                PGPConfig, kmeans, load_official_checkpoint, load_pgp,
-                                read_official_state_dict, save_pgp, synthetic_inputs, ward_ranks)
+from trnet.adapters.pgp import (
+    PGP,
+    AggregatorConfig,
+    ClusteringConfig,
+    DecoderConfig,
+    PGPConfig,
+    kmeans,
+    load_official_checkpoint,
+    load_pgp,
+    read_official_state_dict,
+    save_pgp,
+    synthetic_inputs,
+    ward_ranks,
+)
 from trnet.adapters.pgp.encoder import encode_variable_sequences, lane_graph_adjacency
 from trnet.adapters.pgp.kmeans import initial_indices
 from trnet.adapters.pgp.posenc import SinusoidalEncoding1D
@@ -98,7 +108,7 @@ def test_checkpoint_that_needs_pickled_code_is_refused(tmp_path):
     with pytest.raises(ValueError, match="weights_only"):
         load_official_checkpoint(path)
     torch.save({"epoch": 1}, tmp_path / "none.tar")
-    with pytest.raises(ValueError, match="model_state_dict"):
+    with pytest.raises(TypeError, match="model_state_dict"):
         load_official_checkpoint(tmp_path / "none.tar")
 
 

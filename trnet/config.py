@@ -46,6 +46,9 @@ class TRNetConfig:
         tube_edge_features: TQSA keys carry each map point's offset from the nearest waypoint of
             the querying proposal, so the same point looks different to different modes.
             Default True.
+        max_tube_points: keep only each proposal's nearest ``max_tube_points`` map points of its
+            tube (by distance to the nearest waypoint). ``None`` (default) pools every point in
+            the tube, as the paper does; a cap bounds the cost on dense HD maps with many targets.
         neighbour_samples: how many waypoints of a neighbour's proposal (evenly spaced, ending at
             the last) ``relative_neighbours`` encodes.
         min_scale: lower bound added to the Laplace scale.
@@ -68,6 +71,7 @@ class TRNetConfig:
     relative_neighbours: bool = True
     tube_edge_features: bool = True
     neighbour_samples: int = 6
+    max_tube_points: int | None = None
     min_scale: float = 1e-3
 
     def __post_init__(self) -> None:
@@ -76,6 +80,11 @@ class TRNetConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TRNetConfig.{name}: expected a positive int, got {v!r}")
+        if self.max_tube_points is not None and (isinstance(self.max_tube_points, bool) or
+                                                 not isinstance(self.max_tube_points, int) or
+                                                 self.max_tube_points < 1):
+            raise ValueError(f"TRNetConfig.max_tube_points: expected a positive int or None, got "
+                             f"{self.max_tube_points!r}")
         if self.d_model % self.num_heads:
             raise ValueError(f"TRNetConfig.d_model: expected a multiple of num_heads="
                              f"{self.num_heads}, got {self.d_model}")

@@ -306,30 +306,37 @@ class TRNet(nn.Module):
                     scene: SceneContext):
         """Edges (proposal -> map point in its tube) for the ``T`` targets.
 
-        Returns ``pair_pos [P,2]``, ``pair_type [P]``, ``edge_pair [E]``, ``edge_query [E]`` and
-        ``edge_offset [E,3]`` (point minus nearest waypoint, in the target's frame, and its norm).
+        Returns ``pair_pos [P,2]``/``pair_type [P]`` (each (target, point) pair used, in the
+        target's frame), ``edge_pair [E]``, ``edge_query [E]`` and ``edge_offset [E,3]`` (the
+        point minus its nearest waypoint of the querying proposal, in the target's frame, and
+        that distance). With ``max_tube_points`` each proposal keeps its nearest points only.
         """
         cfg = self.config
         T, M, F, _ = own.shape
+        L = scene.num_points
         pts, pmask = scene.points[b_idx], scene.point_mask[b_idx]  # [T,L,2], [T,L]
         inside = _tube_mask_grouped(own.detach(), pts, pmask, cfg.tube_radius, 5)  # [T,M,L]
-        pair_t, pair_l = inside.any(1).nonzero(as_tuple=True)  # [P]
-        pair_id = torch.full(inside.shape[::2], -1, dtype=torch.long, device=own.device)
-        pair_id[pair_t, pair_l] = torch.arange(pair_t.numel(), device=own.device)
+        e_t, e_m, e_l = inside.nonzero(as_tuple=True)  # [E]
+        query = e_t * M + e_m
+        need_dist = cfg.tube_edge_features or cfg.max_tube_points is not None
+        if need_dist:
+            rel = pts[e_t, e_l][:, None] - own[e_t, e_m]  # [E,F,2] scene frame
+            dist = rel.norm(dim=-1)
+            dmin, nearest = dist.min(-1)
+            if cfg.max_tube_points is not None:
+                keep = _rank_within(query, dmin.detach(), T * M) < cfg.max_tube_points
+                e_t, e_m, e_l, query = e_t[keep], e_m[keep], e_l[keep], query[keep]
+                rel, dmin, nearest = rel[keep], dmin[keep], nearest[keep]
+        pair_key, edge_pair = torch.unique(e_t * L + e_l, return_inverse=True)
+        pair_t, pair_l = pair_key // max(L, 1), pair_key % max(L, 1)
         pair_pos = to_local(pts[pair_t, pair_l], o[pair_t], rot[pair_t])
         pair_type = scene.point_types[b_idx[pair_t], pair_l].long()
-        e_t, e_m, e_l = inside.nonzero(as_tuple=True)  # [E]
-        edge_pair = pair_id[e_t, e_l]
-        edge_query = e_t * M + e_m
         offset = None
         if cfg.tube_edge_features:
-            rel = pair_pos[edge_pair][:, None] - own_local[e_t, e_m]  # [E,F,2]
-            dist = rel.norm(dim=-1)
-            nearest = dist.argmin(-1)
             ar = torch.arange(nearest.numel(), device=own.device)
-            offset = torch.cat([rel[ar, nearest], dist[ar, nearest, None]], -1)
-            offset = offset / max(cfg.tube_radius, 1.0)
-        return pair_pos, pair_type, edge_pair, edge_query, offset
+            near_local = torch.einsum("ei,eij->ej", rel[ar, nearest], rot[e_t])
+            offset = torch.cat([near_local, dmin[:, None]], -1) / max(cfg.tube_radius, 1.0)
+        return pair_pos, pair_type, edge_pair, query, offset
 
     def _pia(self, xq: Tensor, traj: Tensor, scores: Tensor, feats: Tensor, headings: Tensor,
              am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor, rot: Tensor) -> Tensor:
@@ -351,6 +358,18 @@ class TRNet(nn.Module):
             rel = torch.cat([rearrange(nb_local, "e s c -> e (s c)"), dh.cos()[:, None],
                              dh.sin()[:, None]], -1)
         return self.pia(xq, key_feat, e_t * M + e_m, rel)
+
+
+def _rank_within(group: Tensor, value: Tensor, num_groups: int) -> Tensor:
+    """Rank of each entry's ``value`` among the entries of its ``group`` (0 = smallest)."""
+    if group.numel() == 0:
+        return group
+    order = torch.argsort(group.double() * (float(value.max()) + 1.0) + value.double())
+    counts = torch.bincount(group, minlength=num_groups)
+    first = torch.cumsum(counts, 0) - counts
+    rank = torch.empty_like(group)
+    rank[order] = torch.arange(group.numel(), device=group.device) - first[group[order]]
+    return rank
 
 
 def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:

@@ -274,7 +274,8 @@ def _lane_points(inp: Mapping[str, Any], bidx: Tensor, now: Tensor) -> tuple[Ten
     lv = get_field(inp, "lane_vectors")
     if lv is None or la is None or lv.shape[0] == 0:
         empty = now.new_zeros(0, 2)
-        return empty, torch.zeros(0, dtype=torch.long), torch.zeros(0, dtype=torch.long)
+        none = torch.zeros(0, dtype=torch.long, device=now.device)
+        return empty, none, none.clone()
     L = lv.shape[0]
     la = la.long()
     scene_of = torch.full((L,), -1, dtype=torch.long, device=now.device)
@@ -287,8 +288,8 @@ def _lane_points(inp: Mapping[str, Any], bidx: Tensor, now: Tensor) -> tuple[Ten
     if lane_batch is not None:
         scene_of = lane_batch.long()
     types = get_field(inp, "lane_types")
-    types = (torch.full((L,), LANE_CENTERLINE, dtype=torch.long) if types is None
-             else types.long())
+    types = (torch.full((L,), LANE_CENTERLINE, dtype=torch.long, device=now.device)
+             if types is None else types.long())
     keep = scene_of >= 0
     return pos[keep], types[keep], scene_of[keep]
 

@@ -12,7 +12,7 @@ Chunking changes no result beyond float rounding.
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn

@@ -33,8 +33,10 @@ def scatter_sum(values: Tensor, index: Tensor, num_segments: int) -> Tensor:
 
 
 def rotate(vectors: Tensor, rotate_mat: Tensor) -> Tensor:
-    """Row vectors ``[E,2]`` times per-row matrices ``[E,2,2]`` (``v @ R``) -> ``[E,2]``."""
-    return torch.bmm(vectors.unsqueeze(-2), rotate_mat).squeeze(-2)
+    """Row vectors ``[E,2]`` times per-row matrices ``[E,2,2]`` (``v @ R``) -> ``[E,2]``.
+
+    Written out (``v0 R[0,:] + v1 R[1,:]``): a batched 1x2 @ 2x2 matmul is slow on CPU."""
+    return vectors[:, 0:1] * rotate_mat[:, 0] + vectors[:, 1:2] * rotate_mat[:, 1]
 
 
 def rotation_matrices(angles: Tensor) -> Tensor:

@@ -38,8 +38,9 @@ from __future__ import annotations
 
 import contextlib
 import sys
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -90,7 +91,7 @@ def is_pgp_like(predictor: Any) -> bool:
 def cluster_features(h: Tensor, labels: Tensor, k: int) -> tuple[Tensor, Tensor]:
     """Mean of ``h`` ``[R,S,D]`` over each cluster of ``labels`` ``[R,S]`` -> ``[R,K,D]`` and the
     counts ``[R,K]`` (an empty cluster gets a zero feature)."""
-    R, S, D = h.shape
+    R, _, D = h.shape
     sums = h.new_zeros(R, k, D).scatter_add(1, labels.unsqueeze(-1).expand(-1, -1, D), h)
     counts = torch.zeros(R, k, dtype=torch.long, device=h.device).scatter_add(
         1, labels, torch.ones_like(labels))
@@ -108,7 +109,7 @@ def recover_labels(samples: Tensor, modes: Tensor, stride: int = 3,
         labels ``[R,S]`` and ``exact`` ``[R]``: True where every recovered cluster is non-empty
         and its mean equals its mode to ``rtol`` of the trajectories' scale.
     """
-    R, S, T, _ = samples.shape
+    R, S, _, _ = samples.shape
     K = modes.shape[1]
     x = samples[:, :, ::stride].reshape(R, S, -1).double()
     c = modes[:, :, ::stride].reshape(R, K, -1).double()
@@ -141,7 +142,7 @@ class PGPAdapter:
     """
 
     def __init__(self, score_source: str = "cluster_size",
-                 input_config: PGPInputConfig = PGPInputConfig(),
+                 input_config: PGPInputConfig | None = None,
                  agent_types: Sequence[str] = AGENT_TYPES, chunk_size: int = 64,
                  seed: int | None = None, official_clustering: str = "replace",
                  max_nodes: int | None = None, max_edges: int | None = None,
@@ -155,7 +156,7 @@ class PGPAdapter:
         if chunk_size < 1:
             raise ValueError(f"PGPAdapter(chunk_size): expected >= 1, got {chunk_size}")
         self.score_source = score_source
-        self.input_config = input_config
+        self.input_config = input_config or PGPInputConfig()
         self.agent_types = tuple(agent_types)
         self.chunk_size = chunk_size
         self.seed = seed
@@ -294,7 +295,7 @@ class PGPAdapter:
             raise RuntimeError("PGPAdapter: decoder.op_traj was not called during the forward "
                                "pass")
         h = captured["h"]
-        R = h.shape[0]
+        R = int(h.shape[0])
         traj = out["traj"]
         probs = torch.as_tensor(out["probs"], device=traj.device).to(traj.dtype)
         if "clusters" in captured:
@@ -310,7 +311,7 @@ class PGPAdapter:
     # --- back to the batch frame ------------------------------------------------------------------
     def to_proposals(self, run: PGPRun, pb: PGPBatch) -> Proposals:
         B, N = pb.batch_size, pb.num_agents
-        R, K, T, _ = run.traj.shape
+        _, K, T, _ = run.traj.shape
         device = run.traj.device
         dtype = run.traj.dtype
         origins = pb.row_origins.to(device, dtype)

@@ -30,9 +30,9 @@ def _categorical(probs: Tensor, generator: torch.Generator | None) -> Tensor:
 
 
 class PGPAggregator(nn.Module):
-    def __init__(self, cfg: AggregatorConfig = AggregatorConfig()) -> None:
+    def __init__(self, cfg: AggregatorConfig | None = None) -> None:
         super().__init__()
-        c = cfg
+        c = cfg or AggregatorConfig()
         self.pre_train = c.pre_train
         self.pi_h1 = nn.Linear(2 * c.node_enc_size + c.target_agent_enc_size + 2, c.pi_h1_size)
         self.pi_h2 = nn.Linear(c.pi_h1_size, c.pi_h2_size)
@@ -120,7 +120,7 @@ class PGPAggregator(nn.Module):
         Returns:
             ``[B,S,H]`` long node indices (``>= N`` for goal states).
         """
-        B, N, E = pi.shape
+        B, N, _ = pi.shape
         S, H = self.num_samples, self.horizon
         rows = torch.arange(B, device=pi.device).repeat_interleave(S)          # [B*S]
         # Goal states only have their (terminal) self transition.

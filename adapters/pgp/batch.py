@@ -10,8 +10,8 @@ each sample's output back at ``[scene, agent]`` in the batch frame.
 from __future__ import annotations
 
 from collections import Counter
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import torch
@@ -91,7 +91,7 @@ def _as_batch(batch: Batch | Sequence[Scene]) -> Batch:
 def future_at_pgp_rate(window: Scene, cfg: PGPInputConfig) -> tuple[np.ndarray, np.ndarray]:
     """Every agent's future at PGP's steps ``[A,F,2]`` (window frame) and validity ``[A,F]``."""
     ratio = (1.0 / cfg.rate_hz) / window.dt
-    k = int(round(ratio))
+    k = round(ratio)
     if k < 1 or abs(ratio - k) > 1e-3:
         raise ValueError(f"Scene {window.scene_id!r}.dt: expected a step that divides "
                          f"{1.0 / cfg.rate_hz:g} s by an integer, got {window.dt:g} s")
@@ -106,7 +106,7 @@ def future_at_pgp_rate(window: Scene, cfg: PGPInputConfig) -> tuple[np.ndarray, 
     return pos, val
 
 
-def build_pgp_batch(batch: Batch | Sequence[Scene], config: PGPInputConfig = PGPInputConfig(),
+def build_pgp_batch(batch: Batch | Sequence[Scene], config: PGPInputConfig | None = None,
                     *, agent_types: Sequence[str] = AGENT_TYPES,
                     max_nodes: int | None = None, max_edges: int | None = None,
                     max_vehicles: int | None = None, max_pedestrians: int | None = None,
@@ -119,6 +119,7 @@ def build_pgp_batch(batch: Batch | Sequence[Scene], config: PGPInputConfig = PGP
     of such a type is an error. A list of scenes is first collated with
     :func:`trnet.data.batch.collate` (full windows at each scene's current index).
     """
+    config = config or PGPInputConfig()
     b = _as_batch(batch)
     assert b.windows is not None
     unknown = [t for t in agent_types if t not in AGENT_TYPES]

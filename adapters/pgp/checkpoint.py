@@ -47,11 +47,11 @@ def read_official_state_dict(path: str | Path,
         state = ckpt
     else:
         keys = sorted(map(str, ckpt))[:8] if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise ValueError(f"{path}: expected an official PGP checkpoint (a dict with "
-                         f"'model_state_dict') or a state dict of tensors, got {keys}")
+        raise TypeError(f"{path}: expected an official PGP checkpoint (a dict with "
+                        f"'model_state_dict') or a state dict of tensors, got {keys}")
     if not isinstance(state, dict):
-        raise ValueError(f"{path}: model_state_dict: expected a dict of tensors, got "
-                         f"{type(state).__name__}")
+        raise TypeError(f"{path}: model_state_dict: expected a dict of tensors, got "
+                        f"{type(state).__name__}")
     if state and all(k.startswith("module.") for k in state):  # saved from DataParallel
         state = {k[len("module."):]: v for k, v in state.items()}
     return dict(state)

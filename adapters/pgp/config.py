@@ -110,7 +110,7 @@ class PGPConfig:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "PGPConfig":
+    def from_dict(cls, d: dict[str, Any]) -> PGPConfig:
         groups = {"encoder": EncoderConfig, "aggregator": AggregatorConfig,
                   "decoder": DecoderConfig, "clustering": ClusteringConfig}
         unknown = set(d) - set(groups)
@@ -128,12 +128,12 @@ class PGPConfig:
         return cls(**kwargs)
 
     @classmethod
-    def from_json(cls, text: str) -> "PGPConfig":
+    def from_json(cls, text: str) -> PGPConfig:
         return cls.from_dict(json.loads(text))
 
     @classmethod
     def from_official_args(cls, encoder_args: dict, aggregator_args: dict,
-                           decoder_args: dict) -> "PGPConfig":
+                           decoder_args: dict) -> PGPConfig:
         """Build from the official YAML's ``encoder_args``/``aggregator_args``/``decoder_args``."""
         return cls.from_dict({"encoder": encoder_args, "aggregator": aggregator_args,
                               "decoder": decoder_args})

@@ -30,10 +30,10 @@ class TrajectoryClusterer(nn.Module):
             ``None`` means numpy's global ``RandomState``, as in the official code.
     """
 
-    def __init__(self, num_clusters: int, cfg: ClusteringConfig = ClusteringConfig()) -> None:
+    def __init__(self, num_clusters: int, cfg: ClusteringConfig | None = None) -> None:
         super().__init__()
         self.num_clusters = num_clusters
-        self.cfg = cfg
+        self.cfg = cfg or ClusteringConfig()
         self.random_state: np.random.RandomState | int | None = None
 
     def forward(self, traj: Tensor,
@@ -64,9 +64,10 @@ class TrajectoryClusterer(nn.Module):
 
 
 class LVMDecoder(nn.Module):
-    def __init__(self, cfg: DecoderConfig = DecoderConfig(),
-                 clustering: ClusteringConfig = ClusteringConfig()) -> None:
+    def __init__(self, cfg: DecoderConfig | None = None,
+                 clustering: ClusteringConfig | None = None) -> None:
         super().__init__()
+        cfg = cfg or DecoderConfig()
         self.agg_type = cfg.agg_type
         self.num_samples = cfg.num_samples
         self.op_len = cfg.op_len

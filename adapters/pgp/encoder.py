@@ -31,7 +31,7 @@ def encode_variable_sequences(emb: Tensor, masks: Tensor, gru: nn.GRU) -> Tensor
     Returns:
         ``[B,S,H]``: the state after each sequence's last valid step; zeros for empty sequences.
     """
-    B, S, T, _ = emb.shape
+    B, S = emb.shape[:2]
     present = masks[..., 0] == 0                                   # [B,S,T]
     lengths = present.sum(-1)                                      # [B,S]
     nonempty = lengths > 0
@@ -84,9 +84,9 @@ class GAT(nn.Module):
 
 
 class PGPEncoder(nn.Module):
-    def __init__(self, cfg: EncoderConfig = EncoderConfig()) -> None:
+    def __init__(self, cfg: EncoderConfig | None = None) -> None:
         super().__init__()
-        c = cfg
+        c = cfg or EncoderConfig()
         self.target_agent_emb = nn.Linear(c.target_agent_feat_size, c.target_agent_emb_size)
         self.target_agent_enc = nn.GRU(c.target_agent_emb_size, c.target_agent_enc_size,
                                        batch_first=True)

@@ -56,9 +56,17 @@ from trnet import point_types as pt
 from trnet.data.scene import Scene
 
 from .frames import to_agent_frame, wrap_angle
-from .lanegraph import (LaneGraph, assign_pose_to_node, build_lane_graph, in_extent,
-                        infer_successors, lane_poses, padded_poses, points_in_polygon,
-                        visited_edges)
+from .lanegraph import (
+    LaneGraph,
+    assign_pose_to_node,
+    build_lane_graph,
+    in_extent,
+    infer_successors,
+    lane_poses,
+    padded_poses,
+    points_in_polygon,
+    visited_edges,
+)
 
 VEHICLE_TYPES = ("vehicle", "cyclist")
 PEDESTRIAN_TYPES = ("pedestrian",)
@@ -92,11 +100,11 @@ class PGPInputConfig:
 
     @property
     def history_steps(self) -> int:
-        return int(round(self.history_s * self.rate_hz))
+        return round(self.history_s * self.rate_hz)
 
     @property
     def future_steps(self) -> int:
-        return int(round(self.future_s * self.rate_hz))
+        return round(self.future_s * self.rate_hz)
 
     @property
     def lane_radius(self) -> float:
@@ -121,7 +129,8 @@ class PreparedScene:
     stats: dict = field(default_factory=dict)
 
 
-def prepare_scene(scene: Scene, cfg: PGPInputConfig = PGPInputConfig()) -> PreparedScene:
+def prepare_scene(scene: Scene, cfg: PGPInputConfig | None = None) -> PreparedScene:
+    cfg = cfg or PGPInputConfig()
     types = np.asarray(scene.map_types, np.int64)
     lane_idx = np.flatnonzero(types == pt.LANE_CENTERLINE)
     lanes = [lane_poses(scene.map_polylines[i], cfg.polyline_resolution) for i in lane_idx]
@@ -175,7 +184,7 @@ def _map_successors(scene: Scene, lane_idx: np.ndarray) -> list[list[int]] | Non
 # --- motion states ------------------------------------------------------------------------------
 def _keyframe_stride(scene: Scene, cfg: PGPInputConfig) -> int:
     ratio = (1.0 / cfg.rate_hz) / scene.dt
-    k = int(round(ratio))
+    k = round(ratio)
     if k < 1 or abs(ratio - k) > 1e-3:
         raise ValueError(f"Scene {scene.scene_id!r}.dt: expected a step that divides "
                          f"{1.0 / cfg.rate_hz:g} s by an integer (PGP runs at {cfg.rate_hz:g} Hz), "
@@ -247,9 +256,10 @@ class PGPSample:
     stats: Counter = field(default_factory=Counter)
 
 
-def build_sample(scene: Scene, agent: int, cfg: PGPInputConfig = PGPInputConfig(),
+def build_sample(scene: Scene, agent: int, cfg: PGPInputConfig | None = None,
                  prepared: PreparedScene | None = None) -> PGPSample:
     """PGP inputs for agent ``agent`` of ``scene`` at ``scene.current_index``."""
+    cfg = cfg or PGPInputConfig()
     if not 0 <= agent < scene.num_agents:
         raise ValueError(f"build_sample(agent): expected an index in [0, {scene.num_agents}), "
                          f"got {agent}")
@@ -343,7 +353,8 @@ def _lane_graph(prepared: PreparedScene, origin: np.ndarray, yaw: float,
         d = np.abs(allp[:, :2] - origin)
         box = (d[:, 0] <= r) & (d[:, 1] <= r)
         xy = to_agent_frame(allp[:, :2], origin, yaw)
-        rel = wrap_angle(allp[:, 2] - yaw)
+        d_yaw = allp[:, 2] - yaw
+        rel = np.arctan2(np.sin(d_yaw), np.cos(d_yaw))   # in (-pi, pi], as the official
         start = 0
         for lid, lane in zip(cand, lanes):
             sl = slice(start, start + len(lane))
@@ -419,7 +430,6 @@ def collate_pgp(samples: list[PGPSample], *, max_nodes: int | None = None,
                     max_poses)
     rows = samples[0].target.shape[0]
     H = len(samples[0].node_seq)
-    F = len(samples[0].future)
 
     node_feats = np.zeros((B, N, P, 6))
     node_masks = np.ones((B, N, P, 6))

@@ -40,7 +40,6 @@ import torch
 from torch import Tensor
 
 
-
 def as_random_state(random_state: np.random.RandomState | int | None) -> np.random.RandomState:
     if random_state is None:
         return np.random.mtrand._rand
@@ -82,7 +81,7 @@ def _assign(x: Tensor, c: Tensor) -> Tensor:
 
 
 def _sums(x: Tensor, labels: Tensor, k: int) -> tuple[Tensor, Tensor]:
-    B, S, D = x.shape
+    B, _, D = x.shape
     sums = x.new_zeros(B, k, D).scatter_add_(1, labels.unsqueeze(-1).expand(-1, -1, D), x)
     counts = x.new_zeros(B, k).scatter_add_(1, labels, torch.ones_like(labels, dtype=x.dtype))
     return sums, counts

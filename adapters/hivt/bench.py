@@ -1,0 +1,59 @@
+"""``trnet bench --hivt``: HiVT-64 alone vs TwoStage(HiVT-64) on batches of 32 Argoverse-sized
+synthetic scenes (:func:`~trnet.adapters.hivt.synthetic.av1_sized_scenes`), same run, same
+threads. Both sides start from the same trnet ``Batch`` and include building HiVT's inputs."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable
+
+import torch
+from trnet.adapters.hivt.adapter import HiVTAdapter
+from trnet.adapters.hivt.builder import build_from_batch
+from trnet.adapters.hivt.model import HiVT
+from trnet.adapters.hivt.synthetic import av1_sized_scenes
+
+
+def _best_interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, float]:
+    """Best-of-``repeat`` wall time of each function, the functions taking turns (one warm-up
+    call each first), so that load from other processes hits them alike."""
+    for fn in fns.values():
+        fn()
+    best = {name: float("inf") for name in fns}
+    for _ in range(repeat):
+        for name, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            best[name] = min(best[name], time.perf_counter() - t0)
+    return best
+
+
+@torch.no_grad()
+def run(batch_size: int = 32, repeat: int = 3, log=print) -> dict:  # type: ignore[no-untyped-def]
+    from trnet.data.batch import collate
+    from trnet.model import TRNet
+
+    torch.manual_seed(0)
+    hivt = HiVT().eval()
+    two = TRNet.wrap(hivt).eval()
+    batch = collate(av1_sized_scenes(batch_size), 20, 30)
+    adapter = HiVTAdapter()
+    t = _best_interleaved({
+        "build": lambda: build_from_batch(batch),
+        "hivt": lambda: hivt(build_from_batch(batch)),
+        "adapter": lambda: adapter(hivt, batch),
+        "two": lambda: two(batch),
+    }, repeat)
+    t_build, t_hivt, t_adapter, t_two = t["build"], t["hivt"], t["adapter"], t["two"]
+    out = {"batch_size": batch_size, "threads": torch.get_num_threads(),
+           "agents": int(batch.agent_mask.sum()), "build_s": t_build, "hivt_s": t_hivt,
+           "adapter_s": t_adapter, "two_stage_s": t_two, "ratio": t_two / t_hivt,
+           "hivt_ms_per_scene": t_hivt / batch_size * 1e3,
+           "two_stage_ms_per_scene": t_two / batch_size * 1e3}
+    log(f"  HiVT-64 alone (inputs built from the Batch): {t_hivt * 1e3:8.1f} ms per batch of "
+        f"{batch_size} ({out['hivt_ms_per_scene']:.1f} ms/scene; building the inputs "
+        f"{t_build * 1e3:.1f} ms)")
+    log(f"  HiVT-64 + adapter (Proposals, hook):       {t_adapter * 1e3:8.1f} ms")
+    log(f"  TwoStage(HiVT-64):                         {t_two * 1e3:8.1f} ms "
+        f"({out['two_stage_ms_per_scene']:.1f} ms/scene); ratio {out['ratio']:.3f}x")
+    return out

@@ -1,0 +1,78 @@
+"""PGP as a named first stage for :mod:`trnet.jobs` (``--adapter pgp``).
+
+A first-stage folder holds the port's ``pgp.safetensors`` and ``pgp_config.json`` (:func:`save_pgp`)
+and, optionally, ``pgp_adapter.json`` with the adapter's options::
+
+    {"score_source": "cluster_size", "seed": 0, "max_agents": 64, "history_s": 3.0}
+
+``history_s`` is how much past each window keeps (3 s by default: PGP's 2 s plus the two keyframes
+its motion states look back to); the future is PGP's 6 s. Windows are cut at the scenes' own rate;
+the builder samples them at PGP's 2 Hz.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from trnet.checkpoint import atomic_write_text
+from trnet.data.batch import collate
+from trnet.data.scene import Scene
+
+from .adapter import PGPAdapter
+from .checkpoint import load_pgp, save_pgp
+from .inputs import PGPInputConfig
+from .model import PGP
+
+ADAPTER_JSON = "pgp_adapter.json"
+ADAPTER_KEYS = ("score_source", "seed", "max_agents", "history_s", "official_clustering",
+                "chunk_size")
+
+
+def window_steps(dt: float, history_s: float, future_s: float) -> tuple[int, int]:
+    """``(past, future)`` steps of a window at step ``dt`` (``past`` includes the present)."""
+    return round(history_s / dt) + 1, round(future_s / dt)
+
+
+def make_batcher(history_s: float = 3.0, future_s: float = 6.0, max_agents: int | None = 64):
+    """``scenes -> Batch``: windows of ``history_s`` / ``future_s`` at the scenes' own rate."""
+    def make_batch(scenes: Sequence[Scene]) -> Any:
+        dts = {round(s.dt, 6) for s in scenes}
+        if len(dts) != 1:
+            raise ValueError(f"PGP batch: expected scenes at one rate, got steps {sorted(dts)} s")
+        past, future = window_steps(scenes[0].dt, history_s, future_s)
+        return collate(scenes, past, future, max_agents=max_agents)
+    return make_batch
+
+
+def save_first_stage(model: PGP, directory: str | Path, **options: Any) -> Path:
+    """Write the port and the adapter options (keys: see :data:`ADAPTER_KEYS`)."""
+    bad = sorted(set(options) - set(ADAPTER_KEYS))
+    if bad:
+        raise ValueError(f"save_first_stage: unknown options {bad} (expected {ADAPTER_KEYS})")
+    directory = save_pgp(model, directory)
+    atomic_write_text(Path(directory) / ADAPTER_JSON, json.dumps(options, indent=2) + "\n")
+    return Path(directory)
+
+
+def load_first_stage(directory: str | Path):  # type: ignore[no-untyped-def]
+    """``trnet.jobs.FirstStage`` for a folder written by :func:`save_first_stage`."""
+    from trnet.jobs import FirstStage
+
+    directory = Path(directory)
+    opts: dict[str, Any] = {}
+    if (directory / ADAPTER_JSON).is_file():
+        opts = json.loads((directory / ADAPTER_JSON).read_text())
+        bad = sorted(set(opts) - set(ADAPTER_KEYS))
+        if bad:
+            raise ValueError(f"{directory / ADAPTER_JSON}: unknown keys {bad} (expected a subset "
+                             f"of {ADAPTER_KEYS})")
+    cfg = PGPInputConfig()
+    adapter = PGPAdapter(score_source=opts.get("score_source", "cluster_size"),
+                         input_config=cfg, seed=opts.get("seed"),
+                         official_clustering=opts.get("official_clustering", "replace"),
+                         chunk_size=opts.get("chunk_size", 64))
+    batcher = make_batcher(opts.get("history_s", 3.0), cfg.future_s, opts.get("max_agents", 64))
+    return FirstStage(load_pgp(directory), adapter, batcher)
