@@ -32,6 +32,7 @@ TRAIN_FRACTION = 0.8
 FIRST_EPOCHS = 30
 HEAD_EPOCHS = 30
 MAX_AGENTS = 24
+HEAD_OPTIONS = {"max_tube_points": 64}  # bounds the cost: ~9 targets per simulated scene
 
 
 def demo_split(scenes_dir: Path = ASSETS / "scenes"):  # type: ignore[no-untyped-def]
@@ -44,17 +45,19 @@ def demo_split(scenes_dir: Path = ASSETS / "scenes"):  # type: ignore[no-untyped
 
 
 def train_demo(train, held, out: Path, epochs: int | None = None,  # type: ignore[no-untyped-def]
-               progress: bool = True) -> Path:
-    """Train both stages on ``train``; returns the weights folder."""
+               progress: bool = True, first_stage: bool = True) -> Path:
+    """Train both stages on ``train`` (only the head with ``first_stage=False``); returns the
+    weights folder."""
     weights = out / "weights"
     past, future = 20, 30
     bcfg = BaselineConfig(past=past, horizon=future)
-    jobs.train_baseline(train, weights, bcfg,
-                        TrainConfig(epochs=epochs or FIRST_EPOCHS, batch_size=32),
-                        max_agents=MAX_AGENTS, progress=progress, resume=False)
+    if first_stage:
+        jobs.train_baseline(train, weights, bcfg,
+                            TrainConfig(epochs=epochs or FIRST_EPOCHS, batch_size=32),
+                            max_agents=MAX_AGENTS, progress=progress, resume=False)
     first = jobs.baseline_first_stage(weights / "first_stage", max_agents=MAX_AGENTS)
     cache = ProposalCache(jobs.build_cache(first, train, out / "cache_train", progress=progress))
-    jobs.train_head(cache, weights, jobs.head_config_for(cache),
+    jobs.train_head(cache, weights, jobs.head_config_for(cache, **HEAD_OPTIONS),
                     TrainConfig(epochs=epochs or HEAD_EPOCHS, batch_size=32), progress=progress,
                     resume=False)
     jobs.write_weights_info(weights, {"adapter": "baseline", "past": past, "future": future,
