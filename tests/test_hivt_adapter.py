@@ -306,7 +306,8 @@ def test_builder_hand_computed_small_scene() -> None:
     assert bool(d["padding_mask"][2, 20:].all())  # unseen now: no future
     assert torch.equal(d["y"][0, :, 0], torch.arange(1.0, 31.0))
     assert d["edge_index"].shape == (2, 6)
-    # road vectors starting within 50 m of an agent seen now: (0,10)->(4,10), (4,10)->(4,14), (4,14)->(300,14)
+    # road vectors starting within 50 m of an agent seen now:
+    # (0,10)->(4,10), (4,10)->(4,14), (4,14)->(300,14)
     assert d["lane_vectors"].tolist() == [[4.0, 0.0], [0.0, 4.0], [296.0, 0.0]]
     la = d["lane_actor_index"]
     assert torch.all(torch.linalg.vector_norm(d["lane_actor_vectors"], dim=-1) < 50)
@@ -322,7 +323,8 @@ def test_builder_agents_rule_and_report() -> None:
     d = build_scene(s)
     assert d["scene_agent_index"].tolist() == [0, 1, 2, 3, 4, 5, 6]
     assert d["report"]["agents_not_observed"] == 1
-    assert d["report"]["polylines_not_lanes"] == 1 and d["report"]["lane_polylines_single_point"] == 1
+    assert d["report"]["polylines_not_lanes"] == 1
+    assert d["report"]["lane_polylines_single_point"] == 1
     cur = build_scene(s, agents="current")
     assert cur["scene_agent_index"].tolist() == [0, 1, 2, 3, 4, 6]  # agent 5 unseen now
     av = build_scene(s, center="av")
@@ -361,14 +363,16 @@ def test_builder_on_real_av1(with_map: bool, port: HiVT) -> None:
         np.testing.assert_allclose(d["positions"].numpy()[v], want[v], atol=1e-3)
         both = v[:, 1:T] & v[:, : T - 1]
         dx = d["positions"][:, 1:T] - d["positions"][:, : T - 1]
-        torch.testing.assert_close(d["x"][:, 1:][torch.from_numpy(both)], dx[torch.from_numpy(both)])
-        assert not bool(d["x"][:, 1:][torch.from_numpy(~both)].any())
+        both = torch.from_numpy(both)
+        torch.testing.assert_close(d["x"][:, 1:][both], dx[both])
+        assert not bool(d["x"][:, 1:][~both].any())
         assert torch.equal(d["padding_mask"][:, :T], torch.from_numpy(~v[:, :T]))
         lav = torch.linalg.vector_norm(d["lane_actor_vectors"], dim=-1)
         assert bool((lav < 50).all())
         if with_map:
             assert d["lane_vectors"].shape[0] > 0 and d["lane_actor_index"].shape[1] > 0
-            assert bool(torch.all(torch.linalg.vector_norm(d["lane_vectors"], dim=-1) <= 2.0 + 1e-3))
+            spacing = torch.linalg.vector_norm(d["lane_vectors"], dim=-1)
+            assert bool(torch.all(spacing <= 2.0 + 1e-3))
         else:
             assert d["lane_vectors"].shape[0] == 0
     props, _ = HiVTAdapter()(port, build_scenes(sc))
@@ -415,3 +419,23 @@ def test_batch_without_windows_takes_lanes_from_the_map_points(port: HiVT) -> No
     assert segments(with_windows) <= segments(from_points)
     props, _ = HiVTAdapter()(port, bare)
     props.validate()
+
+
+def test_first_stage_folder_round_trip(tmp_path: Path) -> None:
+    from trnet.adapters.hivt import load_first_stage, save_first_stage
+
+    from trnet.jobs import load_first_stage as load_named
+
+    torch.manual_seed(3)
+    m = HiVT().eval()
+    save_first_stage(m, tmp_path / "first_stage", lane_types=[ROAD_CENTERLINE])
+    first = load_named("hivt", tmp_path / "first_stage")
+    assert isinstance(first.adapter, HiVTAdapter) and first.adapter.lane_types == (ROAD_CENTERLINE,)
+    batch = first.make_batch(scenes(2))
+    p0, _ = HiVTAdapter(lane_types=(ROAD_CENTERLINE,))(m, batch)
+    p1, _ = first.adapter(first.predictor, batch)
+    assert_same_proposals(p0, p1)
+    with pytest.raises(ValueError, match="unknown options"):
+        save_first_stage(m, tmp_path / "x", radius=3)
+    with pytest.raises(FileNotFoundError, match="hivt.safetensors"):
+        load_first_stage(tmp_path / "empty")

@@ -132,11 +132,13 @@ def test_aa_encoder_matches_per_step_brute_force(model: HiVT, data: dict) -> Non
                 if data["bos_mask"][i, t]:
                     c = aa.bos_token[t]
                 h = aa.norm1(c)
-                js = [int(j) for j, k in zip(src, dst) if int(k) == i and valid[j, t] and valid[i, t]
+                js = [int(j) for j, k in zip(src, dst)
+                      if int(k) == i and valid[j, t] and valid[i, t]
                       and float(torch.linalg.vector_norm(pos[j, t] - pos[i, t])) < 50]
                 if js:
                     jj = torch.tensor(js)
-                    nbr = aa.nbr_embed([data["x"][jj, t] @ rot[i], (pos[jj, t] - pos[i, t]) @ rot[i]])
+                    nbr = aa.nbr_embed([data["x"][jj, t] @ rot[i],
+                                        (pos[jj, t] - pos[i, t]) @ rot[i]])
                     keys, values = aa.lin_k(nbr), aa.lin_v(nbr)
                 else:
                     keys = values = torch.zeros(0, 64)
@@ -158,7 +160,8 @@ def test_al_encoder_matches_per_agent_brute_force(model: HiVT, data: dict) -> No
             sel = la[1] == i
             lanes = la[0, sel]
             h = al.norm1(actors[i])
-            cat = [al.is_intersection_embed[attrs[0][lanes]], al.turn_direction_embed[attrs[1][lanes]],
+            cat = [al.is_intersection_embed[attrs[0][lanes]],
+                   al.turn_direction_embed[attrs[1][lanes]],
                    al.traffic_control_embed[attrs[2][lanes]]]
             nbr = al.lane_embed([data["lane_vectors"][lanes] @ rot[i], lv[sel] @ rot[i]], cat)
             want = _attend_one(al, al.lin_q(h), al.lin_k(nbr), al.lin_v(nbr), h, actors[i])
@@ -181,8 +184,8 @@ def test_global_interactor_matches_brute_force(model: HiVT, data: dict) -> None:
             h = layer.norm1(x)
             new = []
             for i in range(N):
-                js = torch.tensor([int(j) for j, k in zip(src, dst) if int(k) == i and now[j] and now[i]],
-                                  dtype=torch.long)
+                js = torch.tensor([int(j) for j, k in zip(src, dst)
+                                   if int(k) == i and now[j] and now[i]], dtype=torch.long)
                 rel = (p[js] - p[i]) @ rot[i]
                 dth = ang[js] - ang[i]
                 e = gi.rel_embed([rel, torch.stack((dth.cos(), dth.sin()), -1)])
@@ -275,6 +278,15 @@ def test_forward_does_not_touch_its_input_and_is_deterministic(model: HiVT, data
     assert bool((y0[..., 2:] > 0).all())
 
 
+def test_test_split_inputs_without_y_run(model: HiVT, data: dict) -> None:
+    """The official forward fails when ``y`` is None (the test split); the port does not."""
+    with torch.no_grad():
+        y_none, _ = model({**data, "y": None})
+        y_gone, _ = model({k: v for k, v in data.items() if k != "y"})
+        y_full, _ = model(data)
+    assert torch.equal(y_none, y_full) and torch.equal(y_gone, y_full)
+
+
 def test_attribute_style_input_gives_the_same_output(model: HiVT, data: dict) -> None:
     class Obj:
         pass
@@ -297,7 +309,8 @@ def test_no_map_and_single_agent_scenes_run(model: HiVT) -> None:
 def test_missing_or_bad_fields_name_the_field(model: HiVT, data: dict) -> None:
     for key, value, pattern in (("x", None, "'x'.*missing"),
                                 ("bos_mask", data["bos_mask"].float(), "'bos_mask'.*bool"),
-                                ("rotate_angles", data["rotate_angles"][:-1], "'rotate_angles'.*shape"),
+                                ("rotate_angles", data["rotate_angles"][:-1],
+                                 "'rotate_angles'.*shape"),
                                 ("lane_actor_vectors", None, "'lane_actor_vectors'")):
         bad = dict(data)
         if value is None:
@@ -335,8 +348,8 @@ def test_hivt_loss_matches_hand_computation() -> None:
     for n in range(N):
         if not mask[n].any():
             continue
-        err = [float(sum(torch.linalg.vector_norm(y_hat[m, n, h, :2] - y[n, h]) for h in range(H) if mask[n, h]))
-               for m in range(M)]
+        err = [float(sum(torch.linalg.vector_norm(y_hat[m, n, h, :2] - y[n, h])
+                         for h in range(H) if mask[n, h])) for m in range(M)]
         best = min(range(M), key=lambda m: err[m])
         for h in range(H):
             if mask[n, h]:
@@ -386,7 +399,8 @@ def _lightning_ckpt(model: HiVT, **extra) -> dict:
             "state_dict": model.state_dict(),
             "hyper_parameters": {**model.config.to_dict(), "lr": 5e-4, "weight_decay": 1e-4,
                                  "T_max": 64, "root": "/data", "train_batch_size": 32},
-            "callbacks": {"ModelCheckpoint{'monitor': 'val_minFDE'}": {"best_model_score": torch.tensor(1.0)}},
+            "callbacks": {"ModelCheckpoint{'monitor': 'val_minFDE'}":
+                          {"best_model_score": torch.tensor(1.0)}},
             "optimizer_states": [{"state": {}, "param_groups": [{"lr": 5e-4}]}],
             "lr_schedulers": [{"T_max": 64, "base_lrs": [5e-4]}], **extra}
 
@@ -398,7 +412,8 @@ def test_load_official_checkpoint_strict(tmp_path: Path, data: dict) -> None:
     m = load_official_checkpoint(tmp_path / "epoch=63.ckpt")
     assert m.config == src.config and not m.training
     assert m.checkpoint_info["epoch"] == 63
-    assert all(torch.equal(a, b) for a, b in zip(m.state_dict().values(), src.state_dict().values()))
+    assert all(torch.equal(a, b)
+               for a, b in zip(m.state_dict().values(), src.state_dict().values()))
     # a bare state dict (no Lightning wrapper) with a 'model.' prefix also loads
     torch.save({"model." + k: v for k, v in src.state_dict().items()}, tmp_path / "bare.pt")
     assert load_official_checkpoint(tmp_path / "bare.pt").config.embed_dim == 128

@@ -164,12 +164,14 @@ def lane_fields(starts: Tensor, vectors: Tensor, kinds: Tensor, actor_pos: Tenso
 
 
 # --- one Scene ----------------------------------------------------------------------------------
-def _frame_change(origin: np.ndarray, theta: float, official_rounding: bool):  # type: ignore[no-untyped-def]
+def _frame_change(origin: np.ndarray, theta: float,  # type: ignore[no-untyped-def]
+                  official_rounding: bool):
     """``xy [...,2]`` (source frame) -> ``(xy - origin) @ R(theta)`` as a float32 tensor."""
     if official_rounding:
         o32 = torch.from_numpy(np.asarray(origin, np.float32))
         t32 = torch.tensor(theta, dtype=torch.float32)
-        r32 = torch.stack((torch.stack((t32.cos(), -t32.sin())), torch.stack((t32.sin(), t32.cos()))))
+        c32, s32 = t32.cos(), t32.sin()
+        r32 = torch.stack((torch.stack((c32, -s32)), torch.stack((s32, c32))))
         return lambda xy: torch.matmul(torch.as_tensor(np.asarray(xy, np.float32)) - o32, r32)
     c, s = np.cos(theta), np.sin(theta)
     rot = np.array([[c, -s], [s, c]])

@@ -129,7 +129,8 @@ def config_from_state_dict(sd: Mapping[str, Tensor], hparams: Mapping[str, Any] 
         "historical_steps": int(sd["local_encoder.aa_encoder.bos_token"].shape[0]),
         "node_dim": int(sd["local_encoder.aa_encoder.center_embed.embed.0.weight"].shape[1]),
         "edge_dim": int(sd["local_encoder.aa_encoder.nbr_embed.module_list.1.0.weight"].shape[1]),
-        "num_temporal_layers": _count(sd, r"local_encoder\.temporal_encoder\.transformer_encoder\.layers\.(\d+)\."),
+        "num_temporal_layers": _count(
+            sd, r"local_encoder\.temporal_encoder\.transformer_encoder\.layers\.(\d+)\."),
         "num_global_layers": _count(sd, r"global_interactor\.global_interactor_layers\.(\d+)\."),
         "rotate": "global_interactor.rel_embed.module_list.0.0.weight" in sd,
     }

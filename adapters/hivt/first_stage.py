@@ -38,7 +38,8 @@ def save_first_stage(model: HiVT, directory: str | Path, **options: Any) -> Path
     return directory
 
 
-def make_batcher(past: int, future: int, max_agents: int | None = None):  # type: ignore[no-untyped-def]
+def make_batcher(past: int, future: int,  # type: ignore[no-untyped-def]
+                 max_agents: int | None = None):
     """``scenes -> trnet Batch`` for HiVT."""
     from trnet.data.batch import collate
 

@@ -32,8 +32,10 @@ class GlobalInteractorLayer(GatedAttentionBlock):
         src, dst = edge_index
         h = self.norm1(x)
         q = self.heads(self.lin_q_node(h)).index_select(0, dst)
-        k = self.heads(self.lin_k_node(h)).index_select(0, src) + self.heads(self.lin_k_edge(edge_attr))
-        v = self.heads(self.lin_v_node(h)).index_select(0, src) + self.heads(self.lin_v_edge(edge_attr))
+        k = self.heads(self.lin_k_node(h)).index_select(0, src)
+        k = k + self.heads(self.lin_k_edge(edge_attr))
+        v = self.heads(self.lin_v_node(h)).index_select(0, src)
+        v = v + self.heads(self.lin_v_edge(edge_attr))
         messages = self.aggregate(q, k, v, dst, x.shape[0])
         return self.finish(x, self.gated_update(messages, h))
 

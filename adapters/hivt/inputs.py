@@ -125,7 +125,8 @@ def empty_lanes(like: Tensor) -> dict[str, Tensor]:
 def _check_indices(inp: dict[str, Tensor], N: int) -> None:
     ei = inp["edge_index"]
     if ei.numel() and (int(ei.min()) < 0 or int(ei.max()) >= N):
-        _fail("edge_index", f"agent indices in [0, {N})", f"range [{int(ei.min())}, {int(ei.max())}]")
+        _fail("edge_index", f"agent indices in [0, {N})",
+              f"range [{int(ei.min())}, {int(ei.max())}]")
     la = inp["lane_actor_index"]
     L = inp["lane_vectors"].shape[0]
     if la.numel():

@@ -81,12 +81,6 @@ class HiVT(nn.Module):
         self.decoder = MLPDecoder(cfg.embed_dim, cfg.embed_dim, cfg.future_steps, cfg.num_modes,
                                   uncertain=True)
 
-    def rotate_mat(self, data: Any) -> Tensor | None:
-        """``[N,2,2]`` per-agent rotations from ``rotate_angles`` (``None`` if not ``rotate``)."""
-        if not self.rotate:
-            return None
-        return rotation_matrices(read_inputs(data, self.historical_steps)["rotate_angles"])
-
     def forward(self, data: Any) -> tuple[Tensor, Tensor]:
         inp = read_inputs(data, self.historical_steps)
         rot = rotation_matrices(inp["rotate_angles"]) if self.rotate else None

@@ -45,7 +45,8 @@ def synthetic_scene(seed: int = 0, n_agents: int = 8, steps: int = 50, current: 
             pts = s + np.stack((np.cos(a), np.sin(a))) * 2.0 * np.arange(n)[:, None]
             polylines.append(pts.astype(np.float32))
             types.append(ROAD_CENTERLINE)
-        polylines.append(np.asarray(origin, np.float32)[None] + np.float32([[0, 0], [3, 0], [3, 3]]))
+        corner = np.asarray(origin, np.float32)[None]
+        polylines.append(corner + np.float32([[0, 0], [3, 0], [3, 3]]))
         types.append(CROSSWALK)
         polylines.append(np.asarray(origin, np.float32)[None] + np.float32([[1, 1]]))
         types.append(ROAD_CENTERLINE)  # a single-point road: no vector
@@ -53,7 +54,8 @@ def synthetic_scene(seed: int = 0, n_agents: int = 8, steps: int = 50, current: 
                  headings=headings, valid=valid, agent_ids=[f"a{i}" for i in range(A)],
                  agent_types=["vehicle"] * A, target_indices=np.array([0]), current_index=current,
                  dt=0.1, map_polylines=polylines, map_types=np.array(types, np.int64), city="MIA",
-                 meta={"object_types": ["AGENT"] + (["AV"] if A > 1 else []) + ["OTHERS"] * (A - 2)})
+                 meta={"object_types": (["AGENT"] + (["AV"] if A > 1 else [])
+                                        + ["OTHERS"] * (A - 2))})
 
 
 def transformed(scene: Scene, angle: float, shift) -> Scene:
