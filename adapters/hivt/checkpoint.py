@@ -12,7 +12,6 @@ from __future__ import annotations
 import json
 import os
 import re
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,8 @@ from typing import Any
 import torch
 from torch import Tensor
 from trnet.adapters.hivt.model import HiVT, HiVTConfig
+
+from trnet.checkpoint import atomic_write
 
 CONFIG_KEY = "hivt_config"
 FORMAT = "trnet.hivt/1"
@@ -193,12 +194,5 @@ def load_safetensors(path: str | os.PathLike, device: str | torch.device = "cpu"
 
 
 def _atomic(path: Path, write) -> None:  # type: ignore[no-untyped-def]
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        write(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    """:func:`trnet.checkpoint.atomic_write`, handing ``write`` a ``Path``."""
+    atomic_write(path, lambda tmp: write(Path(tmp)))
