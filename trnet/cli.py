@@ -29,7 +29,8 @@ def _add_data_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     p.add_argument("--map", default=None, help="map spec for AV1, e.g. navmap:MAPDIR")
     p.add_argument("--split", default="all", choices=("train", "heldout", "all"))
     p.add_argument("--train-fraction", type=float, default=0.8)
-    p.add_argument("--limit", type=int, default=None, help="use at most this many scenes")
+    p.add_argument("--limit", type=int, default=None,
+                   help="read at most this many files (before the split)")
     p.add_argument("--past", type=int, default=None)
     p.add_argument("--future", type=int, default=None)
 
@@ -123,7 +124,7 @@ def load_split(args: argparse.Namespace, past: int, future: int):  # type: ignor
     from trnet.data.sources import AV1_SPLIT, load_scenes, parse_spec, split_scenes
 
     kind, _ = parse_spec(args.data)
-    scenes, report = load_scenes(args.data, args.map, past=past, future=future)
+    scenes, report = load_scenes(args.data, args.map, past=past, future=future, limit=args.limit)
     print(f"{args.data}: {report.summary() if hasattr(report, 'summary') else report}",
           file=sys.stderr)
     if args.split != "all":
@@ -133,8 +134,6 @@ def load_split(args: argparse.Namespace, past: int, future: int):  # type: ignor
             n_train = int(round(len(scenes) * args.train_fraction))
         train, held = split_scenes(scenes, n_train)  # natural id order
         scenes = train if args.split == "train" else held
-    if args.limit:
-        scenes = scenes[: args.limit]
     if not scenes:
         raise ValueError(f"--data {args.data} --split {args.split}: no scene left")
     return scenes

@@ -30,6 +30,10 @@ What it does for ``adapter(predictor, batch)``:
    the three best-ranked modes of every agent.
 6. **Frames.** Trajectories go from each agent's frame (+y forward, +x right) to the batch frame:
    ``p = origin + R(yaw - pi/2) p_local``.
+7. **PGP's own loss.** With ``with_loss`` (default) and the predictor in training mode, PGP's
+   training loss (:mod:`.loss`: ``min_ade_k`` + 0.5 ``pi_bc``) on the *target* rows with a
+   complete future goes into ``Proposals.first_stage_loss`` (averaged over those rows across
+   chunks), so that end-to-end training adds it.
 
 It runs wherever the predictor's parameters are (CPU included); nothing assumes a GPU.
 """
@@ -53,6 +57,7 @@ from .batch import PGPBatch, build_pgp_batch, future_at_pgp_rate, slice_inputs
 from .decoder import TrajectoryClusterer
 from .frames import agent_to_scene
 from .inputs import PGPInputConfig
+from .loss import PGPLoss
 
 SCORE_SOURCES = ("cluster_size", "pgp_probs")
 OFFICIAL_CLUSTERING = ("replace", "recover")
@@ -62,7 +67,8 @@ OFFICIAL_CLUSTERING = ("replace", "recover")
 class PGPRun:
     """Raw per-row outputs (agent frames): ``traj`` ``[R,K,T,2]``, ``probs`` ``[R,K]``,
     ``labels`` ``[R,S]``, ``counts`` ``[R,K]``, ``features`` ``[R,K,hidden]``, ``exact`` ``[R]``
-    (whether the labels are known exactly)."""
+    (whether the labels are known exactly), and ``loss``: PGP's training loss (the dict of
+    :func:`.loss.pgp_loss`, averaged over the used rows of all chunks) when it was computed."""
 
     traj: Tensor
     probs: Tensor
@@ -70,6 +76,7 @@ class PGPRun:
     counts: Tensor
     features: Tensor
     exact: Tensor
+    loss: dict | None = None
 
 
 def is_pgp_like(predictor: Any) -> bool:
@@ -139,6 +146,8 @@ class PGPAdapter:
         official_clustering: ``"replace"`` or ``"recover"`` (official models only).
         max_nodes, max_edges, max_vehicles, max_pedestrians: fixed padding sizes for PGP's arrays
             (default: the batch maxima).
+        with_loss: report PGP's training loss (``loss``, a :class:`.loss.PGPLoss`) on the target
+            rows in ``Proposals.first_stage_loss`` when the predictor is in training mode.
     """
 
     def __init__(self, score_source: str = "cluster_size",
@@ -146,7 +155,8 @@ class PGPAdapter:
                  agent_types: Sequence[str] = AGENT_TYPES, chunk_size: int = 64,
                  seed: int | None = None, official_clustering: str = "replace",
                  max_nodes: int | None = None, max_edges: int | None = None,
-                 max_vehicles: int | None = None, max_pedestrians: int | None = None) -> None:
+                 max_vehicles: int | None = None, max_pedestrians: int | None = None,
+                 with_loss: bool = True, loss: PGPLoss | None = None) -> None:
         if score_source not in SCORE_SOURCES:
             raise ValueError(f"PGPAdapter(score_source): expected one of {SCORE_SOURCES}, got "
                              f"{score_source!r}")
@@ -163,6 +173,8 @@ class PGPAdapter:
         self.official_clustering = official_clustering
         self.sizes = {"max_nodes": max_nodes, "max_edges": max_edges,
                       "max_vehicles": max_vehicles, "max_pedestrians": max_pedestrians}
+        self.with_loss = with_loss
+        self.loss = loss or PGPLoss()
         self.last_stats: dict = {}
 
     def __repr__(self) -> str:
@@ -235,16 +247,29 @@ class PGPAdapter:
         device = next(predictor.parameters()).device
         is_port = isinstance(getattr(dec, "clusterer", None), TrajectoryClusterer)
         stats = {"rows": pb.num_rows, "labels_not_exact": 0}
+        want_loss = (self.with_loss and predictor.training
+                     and all(k in pb.ground_truth for k in ("traj", "evf_gt")))
+        row_is_target = pb.target_mask[pb.rows[:, 0], pb.rows[:, 1]]
         outs: list[dict] = []
+        losses: list[dict] = []
         with self._random_context(predictor, is_port, device) as rng:
             for start in range(0, pb.num_rows, self.chunk_size):
                 stop = min(start + self.chunk_size, pb.num_rows)
                 inputs = _to_device(slice_inputs(pb.inputs, start, stop), device)
-                outs.append(self._run_chunk(predictor, inputs, is_port, rng, K, S))
+                result, out = self._run_chunk(predictor, inputs, is_port, rng, K, S)
+                outs.append(result)
+                if want_loss and "pi" in out:
+                    gt = _to_device(slice_inputs(pb.ground_truth, start, stop), device)
+                    losses.append(self.loss(out, gt, row_is_target[start:stop].to(device)))
         cat = {k: torch.cat([o[k] for o in outs]) for k in outs[0]}
         stats["labels_not_exact"] = int((~cat["exact"]).sum())
+        if want_loss and len(losses) < len(outs):
+            stats["first_stage_loss_unavailable"] = 1   # the model's output has no "pi"
+        loss = _combine_losses(losses) if want_loss and len(losses) == len(outs) else None
+        if loss is not None:
+            stats["first_stage_loss_rows"] = int(loss["rows_used"])
         self.last_stats = {**pb.stats, **stats}
-        return PGPRun(**cat)
+        return PGPRun(**cat, loss=loss)
 
     @contextlib.contextmanager
     def _random_context(self, predictor: nn.Module, is_port: bool,
@@ -305,8 +330,8 @@ class PGPAdapter:
             samples = captured["samples"].reshape(R, S, -1, 2)
             labels, exact = recover_labels(samples.detach(), traj.detach())
         features, counts = cluster_features(h, labels.to(h.device), K)
-        return {"traj": traj, "probs": probs, "labels": labels, "counts": counts,
-                "features": features, "exact": exact.cpu()}
+        return ({"traj": traj, "probs": probs, "labels": labels, "counts": counts,
+                 "features": features, "exact": exact.cpu()}, out)
 
     # --- back to the batch frame ------------------------------------------------------------------
     def to_proposals(self, run: PGPRun, pb: PGPBatch) -> Proposals:
@@ -332,7 +357,21 @@ class PGPAdapter:
         return Proposals(trajectories=trajectories, scores=all_scores, features=features,
                          origins=pb.origins.to(device, dtype), headings=pb.headings.to(device, dtype),
                          agent_mask=pb.agent_mask.to(device),
-                         target_mask=pb.target_mask.to(device))
+                         target_mask=pb.target_mask.to(device),
+                         first_stage_loss=run.loss["total"] if run.loss is not None else None)
+
+
+def _combine_losses(parts: list[dict]) -> dict:
+    """Chunk losses -> their mean over all used rows (each chunk weighted by its rows)."""
+    used = sum(int(p["rows_used"]) for p in parts)
+    out: dict = {"rows_used": torch.tensor(used),
+                 "rows_incomplete": torch.tensor(sum(int(p["rows_incomplete"]) for p in parts))}
+    for key in ("total", "min_ade_k", "pi_bc"):
+        if used == 0:
+            out[key] = sum(p[key] for p in parts)          # zeros that keep the graph
+        else:
+            out[key] = sum(p[key] * int(p["rows_used"]) for p in parts) / used
+    return out
 
 
 def _to_device(inputs: dict, device: torch.device) -> dict:

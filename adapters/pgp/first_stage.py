@@ -8,6 +8,14 @@ and, optionally, ``pgp_adapter.json`` with the adapter's options::
 ``history_s`` is how much past each window keeps (3 s by default: PGP's 2 s plus the two keyframes
 its motion states look back to); the future is PGP's 6 s. Windows are cut at the scenes' own rate;
 the builder samples them at PGP's 2 Hz.
+
+Reading rates. The CLI (``trnet eval --adapter pgp --data scenarionet:DIR``) reads scenes at their
+source rate with the window size of ``weights.json`` (``past``, ``future``, in source steps), so
+for the ScenarioNet nuScenes files (10 Hz, interpolated from the 2 Hz keyframes at steps 0, 5,
+10, ...) a weights folder says ``"past": 31, "future": 64``: windows of 95 steps start at
+multiples of 5, so every window's present (step 30 of the window) is a keyframe, and the batcher
+keeps 3 s of past and 6 s of future around it. Read at ``rate_hz=2`` with ``past=7, future=12,
+stride=19`` the reader cuts the same windows (up to targets whose track ends between keyframes).
 """
 
 from __future__ import annotations
@@ -28,7 +36,7 @@ from .model import PGP
 
 ADAPTER_JSON = "pgp_adapter.json"
 ADAPTER_KEYS = ("score_source", "seed", "max_agents", "history_s", "official_clustering",
-                "chunk_size")
+                "chunk_size", "with_loss")
 
 
 def window_steps(dt: float, history_s: float, future_s: float) -> tuple[int, int]:
@@ -73,6 +81,7 @@ def load_first_stage(directory: str | Path):  # type: ignore[no-untyped-def]
     adapter = PGPAdapter(score_source=opts.get("score_source", "cluster_size"),
                          input_config=cfg, seed=opts.get("seed"),
                          official_clustering=opts.get("official_clustering", "replace"),
-                         chunk_size=opts.get("chunk_size", 64))
+                         chunk_size=opts.get("chunk_size", 64),
+                         with_loss=opts.get("with_loss", True))
     batcher = make_batcher(opts.get("history_s", 3.0), cfg.future_s, opts.get("max_agents", 64))
     return FirstStage(load_pgp(directory), adapter, batcher)

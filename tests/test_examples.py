@@ -1,0 +1,38 @@
+"""The examples run end to end on a few real sequences (skipped without ../shared/data)."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def run(args, timeout=600):
+    proc = subprocess.run([sys.executable, *args], cwd=REPO, capture_output=True, text=True,
+                          timeout=timeout)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc.stdout
+
+
+def test_hivt_example_end_to_end(shared_data, tmp_path):
+    out = run(["examples/hivt/run.py", "--work", str(tmp_path), "--epochs", "1",
+               "--head-epochs", "1", "--limit", "20", "--batch-size", "8"])
+    assert "minFDE6" in out
+    r = json.loads((tmp_path / "results.json").read_text())
+    assert r["both"]["num_samples"] == r["counts"]["heldout"] == 4
+    for side in ("first_stage", "refined"):
+        assert set(r["both"][side]) >= {"minADE", "minFDE", "MR", "brier_minFDE"}
+    # the CLI reproduces the evaluation from the weights folder it wrote
+    (tmp_path / "trnet").symlink_to(tmp_path / "head_both" / "trnet")
+    res = tmp_path / "cli.json"
+    from trnet.cli import main
+
+    assert main(["eval", "--adapter", "hivt", "--weights", str(tmp_path), "--data",
+                 f"av1:{shared_data / 'av1'}", "--map", f"navmap:{shared_data / 'av1-navmap'}",
+                 "--limit", "20", "--split", "heldout", "--json", str(res)]) == 0
+    cli = json.loads(res.read_text())
+    assert cli["num_samples"] == 4
+    assert cli["refined"]["minFDE"] == pytest.approx(r["both"]["refined"]["minFDE"], rel=1e-4)
