@@ -55,14 +55,25 @@ def train_demo(train, held, out: Path, epochs: int | None = None,  # type: ignor
         jobs.train_baseline(train, weights, bcfg,
                             TrainConfig(epochs=epochs or FIRST_EPOCHS, batch_size=32),
                             max_agents=MAX_AGENTS, progress=progress, resume=False)
-    first = jobs.baseline_first_stage(weights / "first_stage", max_agents=MAX_AGENTS)
-    cache = ProposalCache(jobs.build_cache(first, train, out / "cache_train", progress=progress))
+
+    def train_fold(scenes, work: Path):  # type: ignore[no-untyped-def]
+        if not (work / "first_stage" / "baseline.safetensors").is_file():
+            jobs.train_baseline(scenes, work, bcfg,
+                                TrainConfig(epochs=epochs or FIRST_EPOCHS, batch_size=32),
+                                max_agents=MAX_AGENTS, progress=progress, resume=True)
+        return jobs.baseline_first_stage(work / "first_stage", max_agents=MAX_AGENTS)
+
+    # The head trains on out-of-fold proposals (see jobs.build_out_of_fold_cache): on 240
+    # scenes the first stage fits its training scenes far better than new ones.
+    cache = ProposalCache(jobs.build_out_of_fold_cache(train, train_fold, out / "oof",
+                                                       progress=progress))
     jobs.train_head(cache, weights, jobs.head_config_for(cache, **HEAD_OPTIONS),
                     TrainConfig(epochs=epochs or HEAD_EPOCHS, batch_size=32), progress=progress,
                     resume=False)
     jobs.write_weights_info(weights, {"adapter": "baseline", "past": past, "future": future,
                                       "map": None, "max_agents": MAX_AGENTS,
                                       "data": "bundled highway-env scenes, training split",
+                                      "head_training": "out-of-fold proposals, 2 folds",
                                       "epochs": epochs or FIRST_EPOCHS})
     return weights
 

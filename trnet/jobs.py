@@ -145,6 +145,34 @@ def build_cache(first: FirstStage, scenes: Sequence[Scene], out_dir: str | Path,
                              meta=meta, progress=progress)
 
 
+def build_out_of_fold_cache(scenes: Sequence[Scene], train_first: Callable[[Sequence[Scene], Path],
+                            FirstStage], out_dir: str | Path, folds: int = 2,
+                            batch_size: int = 32, progress: bool = True) -> Path:
+    """A training cache whose proposals are *out of fold*: the scenes are cut into ``folds``
+    parts, a first stage is trained on all parts but one (``train_first(scenes, work_dir)``)
+    and proposes on the part it did not see. A first stage that has fit its own training scenes
+    proposes far better there than on new scenes; a head trained on such proposals learns to
+    refine proposals it will never see at test time. Out-of-fold proposals look like test-time
+    ones (cross-fitting)."""
+    out = Path(out_dir)
+    parts = [list(range(k, len(scenes), folds)) for k in range(folds)]
+
+    def gen():  # type: ignore[no-untyped-def]
+        for k, held in enumerate(parts):
+            rest = [i for j, p in enumerate(parts) if j != k for i in p]
+            first = train_first([scenes[i] for i in rest], out / f"fold{k}")
+            first.predictor.eval()
+            with torch.no_grad():
+                for batch in scene_batches(scenes, first.make_batch, batch_size, held):
+                    p, s = first.adapter(first.predictor, batch)
+                    fut, fm = first.adapter.targets(batch)
+                    yield p, s, fut, fm, list(batch.scene_ids)
+
+    from trnet.cache import write_cache
+
+    return write_cache(gen(), out / "cache", meta={"out_of_fold": folds})
+
+
 def head_config_for(cache: ProposalCache, **overrides: Any) -> TRNetConfig:
     i = cache.index
     return TRNetConfig(feature_dim=i["feature_dim"], num_modes=i["num_modes"],

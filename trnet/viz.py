@@ -27,14 +27,19 @@ def _plt():  # type: ignore[no-untyped-def]
 def draw_target(ax, history: np.ndarray, history_mask: np.ndarray, target: int,
                 future: np.ndarray, proposals: np.ndarray, proposal_scores: np.ndarray,
                 refined: np.ndarray, refined_scores: np.ndarray, points: np.ndarray,
-                tube_radius: float, title: str = "", view: float = 60.0) -> None:
+                tube_radius: float, title: str = "") -> None:
     """Draw one target agent.
 
     Args: ``history [N,P,2]``, ``history_mask [N,P]``, ``future [F,2]``, ``proposals``/``refined``
-    ``[M,F,2]`` with scores ``[M]``, map ``points [L,2]``; all in one frame.
+    ``[M,F,2]`` with scores ``[M]``, map ``points [L,2]``; all in one frame. The view fits the
+    target's history, ground truth, proposals and refined trajectories.
     """
     best = int(np.argmax(refined_scores))
-    centre = history[target, -1]
+    own = np.concatenate([history[target][history_mask[target]], future,
+                          proposals.reshape(-1, 2), refined.reshape(-1, 2)])
+    lo, hi = own.min(0), own.max(0)
+    centre = (lo + hi) / 2
+    view = max(float((hi - lo).max()) / 2 + 12.0, 25.0)
     if len(points):
         ax.scatter(points[:, 0], points[:, 1], s=1.5, c="0.75", zorder=1, label="map")
         inside = tube_mask(torch.from_numpy(refined[best][None]).float(),
@@ -50,12 +55,12 @@ def draw_target(ax, history: np.ndarray, history_mask: np.ndarray, target: int,
             ax.plot(h[:, 0], h[:, 1], c="#2e86c1" if n == target else "0.35",
                     lw=2.0 if n == target else 1.0, zorder=4)
     for m in range(proposals.shape[0]):
-        ax.plot(proposals[m, :, 0], proposals[m, :, 1], ls="--", c="#8e44ad",
-                lw=0.8 + 2 * float(proposal_scores[m]), alpha=0.8, zorder=5,
-                label="proposals" if m == 0 else None)
         ax.plot(refined[m, :, 0], refined[m, :, 1], c="#e74c3c",
-                lw=0.8 + 2 * float(refined_scores[m]), zorder=6,
-                label="refined" if m == 0 else None)
+                lw=1.0 + 3 * float(refined_scores[m]), zorder=5,
+                label="refined (width = score)" if m == 0 else None)
+        ax.plot(proposals[m, :, 0], proposals[m, :, 1], ls="--", c="#7d3c98",
+                lw=1.0 + 3 * float(proposal_scores[m]), alpha=0.9, zorder=6,
+                label="proposals" if m == 0 else None)
     ax.plot(future[:, 0], future[:, 1], c="#27ae60", lw=2.5, zorder=7, label="ground truth")
     ax.scatter(*future[-1], c="#27ae60", s=25, zorder=8)
     ax.set_xlim(centre[0] - view, centre[0] + view)
