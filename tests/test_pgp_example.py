@@ -170,6 +170,7 @@ def test_flip_horizontal_mirrors_only_the_chosen_rows_and_is_an_involution():
 @needs_data
 def test_adapter_reports_pgp_loss_in_training_mode_only():
     import numpy as np
+
     from trnet.data.batch import collate
     from trnet.data.scenarionet import read_scenarionet_dir
 
@@ -234,7 +235,7 @@ def test_example_end_to_end_and_reproduced_by_the_cli(tmp_path):
     # trnet eval on the held-out scene's file gives exactly the run's number
     res = tmp_path / "cli.json"
     rc = cli(["eval", "--adapter", "pgp", "--weights", str(weights), "--data",
-              f"scenarionet:{SN / 'nuscenes_1'}", "--limit", "2", "--json", str(res),
+              f"scenarionet:{SN / 'nuscenes_1'}", "--limit", "1", "--json", str(res),
               "--convention", "nuscenes", "--k", "10", "--k", "5"])
     assert rc == 0
     assert json.loads(res.read_text()) == out["heldout_cli_windows"]

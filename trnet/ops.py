@@ -161,36 +161,56 @@ def _tube_mask_grouped(traj: Tensor, pts: Tensor, pmask: Tensor, radius: float,
     centres = win.mean(2)  # [G*T,W,2]
     rad = (win - centres.unsqueeze(2)).norm(dim=-1).amax(2)  # [G*T,W]
     flat_traj = traj.reshape(G * T, F, 2)
-    out_flat = out.view(G * T, L)
+    out_lin = out.view(-1)
 
     # 3. candidates: each (trajectory, strip) pair is one contiguous run of sorted points, so a
     # chunk of pairs (sorted by run length, to keep padding low) is one dense [pairs, run] block.
+    # x and y are kept apart (a trailing dim of 2 makes every elementwise op slow).
     r2 = r * r
+    cx, cy = centres.unbind(-1)  # [G*T,W]
+    rad_max = rad.amax(1)  # [G*T]: the widest window of each trajectory
+    inner2 = (r - rad_max).clamp(min=0).square()  # surely in below this
+    outer2 = (r + rad_max).square()  # surely out at or above this
+    fx, fy = flat_traj.unbind(-1)  # [G*T,F]
+    sx, sy = spts[:, 0].contiguous(), spts[:, 1].contiguous()
     order_p = length.argsort(descending=True)
     length_s = length[order_p]
     n_live = int((length_s > 0).sum())
     n_pts = spts.shape[0]
+    neg_len = (-length_s).contiguous()  # ascending
     k0 = 0
     while k0 < n_live:
         run = int(length_s[k0])
-        k1 = min(n_live, k0 + max(1, CHUNK_ELEMENTS // max(1, run * W)))
+        # a chunk ends where runs fall below 60% of its longest (bounded padding)
+        shorter = int(torch.searchsorted(neg_len, -(run * 6 // 10), right=True))
+        k1 = min(n_live, k0 + max(1, CHUNK_ELEMENTS // max(1, run)), max(k0 + 1, shorter))
         sel = order_p[k0:k1]
         ar = torch.arange(run, device=dev)
         idx = (start[sel, None] + ar).clamp_(max=n_pts - 1)  # [Pc,run]
         live = ar < length[sel, None]
         tj = traj_of_pair[sel]  # [Pc]
-        pt = spts[idx]  # [Pc,run,2]
-        d2 = (pt[:, :, None] - centres[tj][:, None]).square_().sum(-1)  # [Pc,run,W]
-        rr = rad[tj][:, None]  # [Pc,1,W]
-        inner = (r - rr).clamp(min=0)
-        hit = (d2 < inner * inner).any(-1) & live
-        maybe = (d2 < (r + rr).square()).any(-1) & live & ~hit
-        mp, mr = maybe.nonzero(as_tuple=True)
-        if mp.numel():
-            diff = flat_traj[tj[mp]] - pt[mp, mr][:, None]  # [K',F,2]
-            hit[mp, mr] = diff.square_().sum(-1).amin(1) < r2
-        hp, hr = hit.nonzero(as_tuple=True)
-        out_flat[tj[hp], sl[idx[hp, hr]]] = True
+        flat_idx = idx.view(-1)
+        px, py = sx.index_select(0, flat_idx).view_as(idx), sy.index_select(0, flat_idx).view_as(idx)
+        # distance to the nearest window centre, against the trajectory's widest window
+        cxs, cys = cx[tj], cy[tj]  # [Pc,W]
+        dmin = (px - cxs[:, :1]).square_().add_((py - cys[:, :1]).square_())
+        for k in range(1, W):
+            torch.minimum(dmin, (px - cxs[:, k, None]).square_().add_(
+                (py - cys[:, k, None]).square_()), out=dmin)
+        hit = (dmin < inner2[tj, None]) & live
+        hit = hit.view(-1)
+        maybe = ((dmin < outer2[tj, None]) & live).view(-1) & ~hit
+        # 1-D gathers throughout: index_select is far faster than multi-index advanced indexing
+        mf = maybe.nonzero().squeeze(1)  # flat [Pc*run] positions in the band
+        if mf.numel():
+            t = tj.index_select(0, mf // run)
+            d2 = (fx.index_select(0, t) - px.view(-1).index_select(0, mf)[:, None]).square_()
+            d2.add_((fy.index_select(0, t) - py.view(-1).index_select(0, mf)[:, None]).square_())
+            hit.index_copy_(0, mf, d2.amin(1) < r2)
+        hf = hit.nonzero().squeeze(1)
+        rows = tj.index_select(0, hf // run)
+        cols = sl.index_select(0, flat_idx.index_select(0, hf))
+        out_lin.index_fill_(0, rows * L + cols, True)
         k0 = k1
     return out
 

@@ -33,12 +33,11 @@ import shutil
 import sys
 import time
 from collections import Counter
+from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import torch
-
-from trnet import jobs
 from trnet.adapters.pgp import (
     PGP,
     AggregatorConfig,
@@ -52,6 +51,8 @@ from trnet.adapters.pgp import (
     save_first_stage,
 )
 from trnet.adapters.pgp.loss import PGPLoss
+
+from trnet import jobs
 from trnet.cache import ProposalCache
 from trnet.checkpoint import atomic_write_text
 from trnet.data.scene import Scene
@@ -85,7 +86,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--cache-stride", type=int, default=2,
                     help="2 Hz steps between the windows cached for the TRNet head")
     ap.add_argument("--heldout-stride", type=int, default=2)
-    ap.add_argument("--pgp-epochs", type=int, default=10)
+    ap.add_argument("--pgp-epochs", type=int, default=20)
     ap.add_argument("--pgp-batch-size", type=int, default=32)
     ap.add_argument("--pgp-lr", type=float, default=1e-3)
     ap.add_argument("--train-samples", type=int, default=200,
@@ -93,7 +94,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     ap.add_argument("--eval-samples", type=int, default=1000,
                     help="samples per agent when caching and evaluating (official 1000)")
     ap.add_argument("--no-flips", action="store_true", help="no random horizontal flips")
-    ap.add_argument("--head-epochs", type=int, default=20)
+    ap.add_argument("--head-epochs", type=int, default=30)
     ap.add_argument("--head-batch-size", type=int, default=8)
     ap.add_argument("--head-lr", type=float, default=5e-4)
     ap.add_argument("--max-tube-points", type=int, default=64)
@@ -130,7 +131,7 @@ def every(windows: Sequence[Scene], stride: int) -> list[Scene]:
 
 def split_by_scene(windows: Sequence[Scene], fraction: float) -> tuple[list[Scene], list[Scene]]:
     n_groups = len({split_key(w) for w in windows})
-    n_train = int(round(n_groups * fraction))
+    n_train = round(n_groups * fraction)
     if not 0 < n_train < n_groups:
         raise ValueError(f"--train-fraction {fraction}: {n_groups} scenes give {n_train} "
                          f"training scenes; expected at least one scene on each side")
