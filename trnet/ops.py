@@ -5,11 +5,11 @@ Both masks are exact, and both avoid materialising a ``[..., M, F, L]`` float te
 * :func:`tube_mask` pre-filters with a coarse bound: only the points inside a trajectory's
   bounding box grown by ``tau`` are candidates (found through strips of y-sorted points, so a
   trajectory never scans all ``L`` points). It then bounds each window of ``w`` consecutive
-  waypoints by a disk (centre ``c``, radius ``r``); the triangle inequality gives, for every
-  waypoint in the window, ``|p-c| - r <= |p-y_f| <= |p-c| + r``. So a candidate is surely inside
-  the tube when some window has ``|p-c| < tau - r``, surely outside when every window has
-  ``|p-c| >= tau + r``, and only the band in between is checked waypoint by waypoint. Candidates
-  are processed in chunks.
+  waypoints by a disk (centre ``c``, radius at most ``r``, the trajectory's widest window); the
+  triangle inequality gives, for every waypoint in the window, ``|p-c| - r <= |p-y_f| <= |p-c| +
+  r``. So a candidate is surely inside the tube when its nearest window centre has ``|p-c| < tau -
+  r``, surely outside when ``|p-c| >= tau + r``, and only the band in between is checked waypoint
+  by waypoint. Candidates are processed in chunks.
 * :func:`group_mask` works chunk by chunk over the query agents.
 
 :func:`edge_softmax` and :func:`edge_attention` run attention over an explicit edge list (query
