@@ -18,3 +18,21 @@ def test_demo_runs_on_bundled_assets(tmp_path, capsys):
     assert r["refined"]["minFDE"] != r["first_stage"]["minFDE"]
     png = (tmp_path / "demo.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000
+
+
+def test_train_demo_trains_on_out_of_fold_proposals_and_the_demo_loads_its_weights(tmp_path):
+    from trnet.cache import ProposalCache
+
+    train, held, _ = demo.demo_split()
+    train, held = train[:12], held[:3]
+    weights = demo.train_demo(train, held, tmp_path, epochs=1, progress=False)
+    info = json.loads((weights / "weights.json").read_text())
+    assert info["head_training"] == "out-of-fold proposals, 2 folds"
+    # every training scene is proposed on exactly once, by the fold that did not train on it
+    cache = ProposalCache(tmp_path / "oof" / "cache")
+    assert sorted(cache.index["scene_ids"]) == sorted(s.scene_id for s in train)
+    assert (tmp_path / "oof" / "fold0" / "first_stage").is_dir()
+    assert (tmp_path / "oof" / "fold1" / "first_stage").is_dir()
+    r = demo.run(tmp_path / "out", scenes_dir=None, weights_dir=weights, progress=False,
+                 max_examples=1)
+    assert r["weights"] == str(weights) and r["num_samples"] > 0
