@@ -67,9 +67,13 @@ def main() -> None:
     ap.add_argument("--variants", default="both")
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--publish", action="store_true", help="copy weights to examples/hivt/weights")
+    ap.add_argument("--map", choices=["navmap", "none"], default="navmap",
+                    help="'none': HiVT without lanes (the map ablation; pass --variants '')")
     args = ap.parse_args()
+    if args.publish and args.map != "navmap":
+        ap.error("--publish copies the map-aware weights; drop it with --map none")
     work = Path(args.work)
-    map_spec = f"navmap:{DATA / 'av1-navmap'}"
+    map_spec = f"navmap:{DATA / 'av1-navmap'}" if args.map == "navmap" else None
     scenes, report = load_scenes(f"av1:{DATA / 'av1'}", map_spec, past=20, future=30,
                                  limit=args.limit, progress=False)
     n_train = AV1_SPLIT[0] if len(scenes) == sum(AV1_SPLIT) else int(len(scenes) * 0.8)
@@ -79,7 +83,7 @@ def main() -> None:
     print(f"{report.summary()}; {len(train)} train / {len(held)} held out")
     if not (work / "first_stage" / "hivt.safetensors").is_file():
         train_hivt(train, work, args.epochs, args.batch_size)
-    info = {"adapter": "hivt", "past": 20, "future": 30, "map": "navmap",
+    info = {"adapter": "hivt", "past": 20, "future": 30, "map": "navmap" if map_spec else None,
             "data": "Argoverse 1, first 2,400 of ../shared/data/av1 (natural id order), "
                     "CC BY-NC-SA 4.0; navigation map CC BY-NC 4.0 / OpenStreetMap",
             "first_stage": f"HiVT-64 port, {args.epochs} epochs", "head_epochs": args.head_epochs}
@@ -93,7 +97,9 @@ def main() -> None:
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     results["first_stage"] = jobs.evaluate_cache(None, cache, ho)
     results["counts"] = {"train": len(tr), "heldout": len(ho), "hivt_epochs": args.epochs}
-    for name in args.variants.split(","):
+    results_path.write_text(json.dumps(results, indent=2))
+    print("first stage", json.dumps(results["first_stage"]))
+    for name in filter(None, args.variants.split(",")):
         out = work / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
             jobs.train_head(cache, out, jobs.head_config_for(cache, **VARIANTS[name]),
