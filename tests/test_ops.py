@@ -4,8 +4,15 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trnet.ops import (edge_attention, edge_softmax, group_mask, group_mask_reference,
-                       group_mask_targets, tube_mask, tube_mask_reference)
+from trnet.ops import (
+    edge_attention,
+    edge_softmax,
+    group_mask,
+    group_mask_reference,
+    group_mask_targets,
+    tube_mask,
+    tube_mask_reference,
+)
 
 sizes = st.tuples(st.integers(1, 2), st.integers(1, 4), st.integers(1, 3), st.integers(1, 9),
                   st.integers(0, 30))

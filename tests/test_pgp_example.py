@@ -250,10 +250,21 @@ def test_committed_weights_evaluate_through_the_cli(tmp_path):
         pytest.skip("examples/pgp/weights is not written yet")
     res = tmp_path / "w.json"
     rc = cli(["eval", "--adapter", "pgp", "--weights", str(weights), "--data",
-              f"scenarionet:{SN / 'nuscenes_4'}", "--limit", "1", "--json", str(res),
+              f"scenarionet:{SN / 'nuscenes_4'}", "--json", str(res),
               "--convention", "nuscenes", "--k", "10", "--k", "5"])
     assert rc == 0
     r = json.loads(res.read_text())
-    assert r["num_samples"] > 0
-    assert all(math.isfinite(r[s][m]) for s in ("first_stage", "refined")
-               for m in ("minADE", "minFDE", "MR"))
+    # the two held-out scenes reproduce the numbers recorded by examples/pgp/run.py
+    expected = json.loads((REPO / "examples" / "pgp" / "heldout_reference.json").read_text())
+    assert r["num_samples"] == expected["num_samples"] > 0
+    def flat(d, pre=""):
+        out = {}
+        for k, v in d.items():
+            out.update(flat(v, f"{pre}{k}/") if isinstance(v, dict) else {pre + k: v})
+        return out
+
+    got, want = flat(r), flat(expected)
+    assert got.keys() == want.keys()
+    for key, v in want.items():  # float summation order may differ between processes
+        assert got[key] == (pytest.approx(v, rel=1e-6, abs=1e-9)
+                            if isinstance(v, float) else v), key

@@ -7,8 +7,8 @@ import sys
 from pathlib import Path
 
 import torch
-
 from helpers import random_inputs
+
 from trnet import TRNet, jobs
 from trnet.cache import ProposalCache, write_cache
 from trnet.checkpoint import load_tensors

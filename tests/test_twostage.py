@@ -4,7 +4,15 @@ import pytest
 import torch
 from torch import nn
 
-from trnet import CallableAdapter, HookAdapter, Proposals, SceneContext, TRNet, TRNetConfig, TwoStage
+from trnet import (
+    CallableAdapter,
+    HookAdapter,
+    Proposals,
+    SceneContext,
+    TRNet,
+    TRNetConfig,
+    TwoStage,
+)
 
 M, F, D = 3, 6, 8
 
