@@ -164,22 +164,76 @@ def bench_trnet(B=32, N=40, L=3000, M=6, F=30, D=128, targets="one", log=print) 
     return out
 
 
-def run(quick: bool = False, json_path: str | None = None, hivt: bool = False, log=print) -> dict:
+def bench_cache(cache_dir: str, head_dir: str, batch_size: int = 32, max_batches: int = 20,
+                log=print) -> dict:
+    """Throughput of a TRNet head on cached proposals: inference (no grad, eval mode) and
+    training steps (forward, loss, backward, AdamW step), in scenes per second, over the first
+    ``max_batches`` batches of the cache (reading from the memory-mapped shards included)."""
+    from trnet.cache import ProposalCache
+    from trnet.model import TRNet
+
+    cache = ProposalCache(cache_dir)
+    head = TRNet.from_pretrained(head_dir)
+    idx = list(range(min(len(cache), batch_size * max_batches)))
+
+    def infer() -> int:
+        head.eval()
+        n = 0
+        with torch.no_grad():
+            for b in cache.batches(batch_size, idx):
+                head(b.proposals, b.scene)
+                n += b.proposals.batch_size
+        return n
+
+    opt = torch.optim.AdamW(head.parameters(), lr=0.0)  # lr 0: the weights stay as loaded
+
+    def train() -> int:
+        head.train()
+        n = 0
+        for b in cache.batches(batch_size, idx):
+            opt.zero_grad(set_to_none=True)
+            head.loss(head(b.proposals, b.scene), b.future, b.future_mask)["total"].backward()
+            opt.step()
+            n += b.proposals.batch_size
+        return n
+
+    t0 = time.perf_counter()
+    n = infer()
+    t_inf = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    train()
+    t_tr = time.perf_counter() - t0
+    out = {"cache": str(cache_dir), "scenes": n, "batch_size": batch_size,
+           "inference_scenes_per_s": n / t_inf, "train_scenes_per_s": n / t_tr}
+    log(f"  cached proposals ({n} scenes, batch {batch_size}): inference "
+        f"{n / t_inf:7.1f} scenes/s | training {n / t_tr:7.1f} scenes/s")
+    return out
+
+
+def run(quick: bool = False, json_path: str | None = None, hivt: bool = False,
+        cache: str | None = None, head: str | None = None, core: bool = True,
+        log=print) -> dict:
+    """``core``: the tube and TRNet benchmarks; ``hivt``: HiVT-64 alone vs TwoStage(HiVT-64);
+    ``cache`` and ``head``: a head's throughput on cached proposals."""
     torch.manual_seed(0)
     log(f"trnet bench (torch {torch.__version__}, {torch.get_num_threads()} threads)")
     results: dict = {"threads": torch.get_num_threads(), "torch": torch.__version__}
-    log("1. Tube pooling, B=8 N=32 M=6 F=30 tau=20 m, points uniform over 200 m x 200 m")
-    results["tube"] = bench_tube(sizes=(1_000, 10_000) if quick else (1_000, 10_000, 100_000),
-                                 log=log)
-    log("2. TRNet forward/backward, AV1-like sizes")
-    results["trnet"] = [bench_trnet(targets="one", log=log)]
-    if not quick:
-        results["trnet"].append(bench_trnet(targets="all", log=log))
+    if core:
+        log("1. Tube pooling, B=8 N=32 M=6 F=30 tau=20 m, points uniform over 200 m x 200 m")
+        results["tube"] = bench_tube(
+            sizes=(1_000, 10_000) if quick else (1_000, 10_000, 100_000), log=log)
+        log("2. TRNet forward/backward, AV1-like sizes")
+        results["trnet"] = [bench_trnet(targets="one", log=log)]
+        if not quick:
+            results["trnet"].append(bench_trnet(targets="all", log=log))
     if hivt:
         log("3. HiVT-64 alone vs TwoStage(HiVT-64), batch 32 Argoverse-sized scenes")
         from trnet.adapters.hivt import bench as hivt_bench  # type: ignore[attr-defined]
 
         results["hivt"] = hivt_bench.run(log=log)
+    if cache and head:
+        log("4. A TRNet head on cached proposals")
+        results["cache"] = bench_cache(cache, head, log=log)
     if json_path:
         Path(json_path).write_text(json.dumps(results, indent=2))
         log(f"wrote {json_path}")

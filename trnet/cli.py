@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--json", default=None)
     p.add_argument("--hivt", action="store_true", help="also HiVT-64 alone vs TwoStage(HiVT-64)")
+    p.add_argument("--cache", default=None, help="with --head: a head's throughput on this cache")
+    p.add_argument("--head", default=None, help="a TRNet folder (trnet.safetensors + config)")
+    p.add_argument("--no-core", action="store_true", help="skip the tube and TRNet benchmarks")
     p.set_defaults(func=cmd_bench)
 
     try:
@@ -243,7 +246,10 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from trnet import bench
 
-    bench.run(quick=args.quick, json_path=args.json, hivt=args.hivt)
+    if bool(args.cache) != bool(args.head):
+        raise SystemExit("trnet bench: --cache and --head go together")
+    bench.run(quick=args.quick, json_path=args.json, hivt=args.hivt, cache=args.cache,
+              head=args.head, core=not args.no_core)
     return 0
 
 
