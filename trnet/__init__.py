@@ -7,11 +7,11 @@
 
 __version__ = "0.1.0"
 
-from trnet.adapter import Adapter, CallableAdapter, HookAdapter  # noqa: E402
-from trnet.config import TRNetConfig  # noqa: E402
-from trnet.model import TRNet  # noqa: E402
-from trnet.twostage import TwoStage  # noqa: E402
-from trnet.types import Proposals, Refined, SceneContext  # noqa: E402
+from trnet.adapter import Adapter, CallableAdapter, HookAdapter
+from trnet.config import TRNetConfig
+from trnet.model import TRNet
+from trnet.twostage import TwoStage
+from trnet.types import Proposals, Refined, SceneContext
 
 __all__ = [
     "Adapter",

@@ -26,7 +26,8 @@ When the predictor is trained end to end, an adapter reports the first stage's o
 from __future__ import annotations
 
 import importlib
-from typing import Any, Callable, Protocol, runtime_checkable
+from collections.abc import Callable
+from typing import Any, Protocol, runtime_checkable
 
 from torch import Tensor, nn
 

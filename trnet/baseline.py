@@ -101,7 +101,7 @@ class BaselinePredictor(nn.Module):
         logits = self.score_head(feats).squeeze(-1)
 
         M, F, d = cfg.num_modes, cfg.horizon, cfg.d_model
-        full = lambda *shape: a.new_zeros(B, N, *shape)  # noqa: E731
+        full = lambda *shape: a.new_zeros(B, N, *shape)
         res = {"loc": full(M, F, 2), "scale": full(M, F, 2).fill_(1.0), "logits": full(M),
                "features": full(M, d)}
         res["loc"][b_idx, n_idx] = loc
@@ -154,7 +154,7 @@ class BaselinePredictor(nn.Module):
         return directory
 
     @classmethod
-    def load(cls, directory: str | Path) -> "BaselinePredictor":
+    def load(cls, directory: str | Path) -> BaselinePredictor:
         import json
 
         from trnet.checkpoint import load_strict, load_tensors
@@ -168,7 +168,7 @@ class BaselinePredictor(nn.Module):
                     str(directory / "baseline.safetensors"))
         return model
 
-    def trnet_adapter(self) -> "BaselineAdapter":
+    def trnet_adapter(self) -> BaselineAdapter:
         return BaselineAdapter()
 
 

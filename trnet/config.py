@@ -114,7 +114,7 @@ class TRNetConfig:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = "config") -> "TRNetConfig":
+    def from_dict(cls, d: dict[str, Any], source: str = "config") -> TRNetConfig:
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(d) - known)
         if unknown:
@@ -127,7 +127,7 @@ class TRNetConfig:
         return cls(**d)
 
     @classmethod
-    def load(cls, path: str | Path) -> "TRNetConfig":
+    def load(cls, path: str | Path) -> TRNetConfig:
         path = Path(path)
         try:
             d = json.loads(path.read_text())

@@ -287,7 +287,7 @@ class TRNet(nn.Module):
         return save_head(self, directory)
 
     @classmethod
-    def from_pretrained(cls, directory: str | Path, map_location: str = "cpu") -> "TRNet":
+    def from_pretrained(cls, directory: str | Path, map_location: str = "cpu") -> TRNet:
         """Load a head written by :meth:`save_pretrained`, strictly."""
         from trnet.checkpoint import load_head
 
@@ -376,4 +376,4 @@ def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:
     return sum(p.numel() for p in module.parameters() if p.requires_grad or not trainable_only)
 
 
-__all__ = ["TRNet", "TRNetConfig", "rotation", "to_local", "to_scene", "num_parameters"]
+__all__ = ["TRNet", "TRNetConfig", "num_parameters", "rotation", "to_local", "to_scene"]

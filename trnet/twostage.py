@@ -9,8 +9,9 @@ first stage's own loss that the adapter reports (the paper's ``L_total``).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import torch
 from torch import Tensor, nn
@@ -47,7 +48,7 @@ class TwoStage(nn.Module):
     # --- construction ------------------------------------------------------------------------
     @classmethod
     def build(cls, predictor: nn.Module, adapter: Any = None, config: TRNetConfig | None = None,
-              freeze: bool = True, example_batch: Any = None) -> "TwoStage":
+              freeze: bool = True, example_batch: Any = None) -> TwoStage:
         adapter = resolve_adapter(predictor, adapter)
         if config is None:
             config = infer_config(predictor, adapter, example_batch)
@@ -56,7 +57,7 @@ class TwoStage(nn.Module):
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, predictor: nn.Module, adapter: Any = None,
-                        freeze: bool = True, map_location: str = "cpu") -> "TwoStage":
+                        freeze: bool = True, map_location: str = "cpu") -> TwoStage:
         head = TRNet.from_pretrained(directory, map_location=map_location)
         return cls(predictor, resolve_adapter(predictor, adapter), head, freeze=freeze)
 
@@ -98,7 +99,7 @@ class TwoStage(nn.Module):
             out["total"] = out["total"] + first
         return out
 
-    def train(self, mode: bool = True) -> "TwoStage":
+    def train(self, mode: bool = True) -> TwoStage:
         super().train(mode)
         if self.frozen:
             self.predictor.eval()

@@ -10,8 +10,8 @@ changes a result.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
-from typing import Sequence
 
 import torch
 from torch import Tensor
@@ -119,7 +119,7 @@ class Proposals:
         return int(self.features.shape[-1])
 
     # --- checks ------------------------------------------------------------------------------
-    def validate(self) -> "Proposals":
+    def validate(self) -> Proposals:
         """Raise ``ValueError`` naming the field, the expected and the actual value."""
         _check_shape("Proposals.trajectories", self.trajectories, [None, None, None, None, 2],
                      "float")
@@ -157,13 +157,13 @@ class Proposals:
         return self
 
     # --- conversions -------------------------------------------------------------------------
-    def to(self, device: torch.device | str) -> "Proposals":
+    def to(self, device: torch.device | str) -> Proposals:
         return _map_tensors(self, lambda t: t.to(device))
 
-    def detach(self) -> "Proposals":
+    def detach(self) -> Proposals:
         return _map_tensors(self, lambda t: t.detach())
 
-    def replace(self, **changes: object) -> "Proposals":
+    def replace(self, **changes: object) -> Proposals:
         return dataclasses.replace(self, **changes)  # type: ignore[arg-type]
 
     @classmethod
@@ -175,7 +175,7 @@ class Proposals:
         origins: Sequence[Tensor],
         headings: Sequence[Tensor],
         target_mask: Sequence[Tensor] | None = None,
-    ) -> "Proposals":
+    ) -> Proposals:
         """Pad unbatched per-scene tensors of varying ``N`` into one batch.
 
         Scene ``b`` gives ``trajectories[b]`` ``[N_b,M,F,2]``, ``scores[b]`` ``[N_b,M]``,
@@ -237,7 +237,7 @@ class SceneContext:
         return int(self.points.shape[1])
 
     def validate(self, batch_size: int | None = None,
-                 num_point_types: int | None = None) -> "SceneContext":
+                 num_point_types: int | None = None) -> SceneContext:
         _check_shape("SceneContext.points", self.points, [batch_size, None, 2], "float")
         B, L, _ = self.points.shape
         _check_shape("SceneContext.point_types", self.point_types, [B, L], "long")
@@ -251,11 +251,11 @@ class SceneContext:
                       "raise TRNetConfig.num_point_types")
         return self
 
-    def to(self, device: torch.device | str) -> "SceneContext":
+    def to(self, device: torch.device | str) -> SceneContext:
         return _map_tensors(self, lambda t: t.to(device))
 
     @classmethod
-    def empty(cls, batch_size: int, device: torch.device | str = "cpu") -> "SceneContext":
+    def empty(cls, batch_size: int, device: torch.device | str = "cpu") -> SceneContext:
         """A batch of scenes with no map at all (zero points)."""
         return cls(
             points=torch.zeros(batch_size, 0, 2, device=device),
@@ -264,7 +264,7 @@ class SceneContext:
         )
 
     @classmethod
-    def from_list(cls, points: Sequence[Tensor], point_types: Sequence[Tensor]) -> "SceneContext":
+    def from_list(cls, points: Sequence[Tensor], point_types: Sequence[Tensor]) -> SceneContext:
         """Pad per-scene ``points[b]`` ``[L_b,2]`` and ``point_types[b]`` ``[L_b]``."""
         B = len(points)
         if len(point_types) != B:
@@ -303,7 +303,7 @@ class Refined:
     scores: Tensor
     proposals: Proposals
 
-    def to(self, device: torch.device | str) -> "Refined":
+    def to(self, device: torch.device | str) -> Refined:
         return Refined(self.trajectories.to(device), self.scales.to(device),
                        self.logits.to(device), self.scores.to(device), self.proposals.to(device))
 

@@ -4,8 +4,8 @@ agent's history, the target's ground truth, its proposals, the refined trajector
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import torch

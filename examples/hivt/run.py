@@ -23,10 +23,10 @@ import shutil
 from pathlib import Path
 
 import torch
-
-from trnet import TRNet, jobs
 from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
 from trnet.adapters.hivt.first_stage import load_first_stage, make_batcher, save_first_stage
+
+from trnet import TRNet, jobs
 from trnet.cache import ProposalCache
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
 from trnet.train import TrainConfig, epoch_indices, fit
