@@ -37,9 +37,12 @@ VARIANTS = {"pia": dict(use_tqsa=False, use_pia=True), "tqsa": dict(use_tqsa=Tru
             "both": dict(use_tqsa=True, use_pia=True)}
 
 
-def train_hivt(train, out: Path, epochs: int, batch_size: int) -> None:  # type: ignore
+def train_hivt(train, out: Path, epochs: int, batch_size: int,  # type: ignore
+               init: Path | None = None) -> None:
     torch.manual_seed(0)
     model = HiVT(HiVTConfig(embed_dim=64))
+    if init is not None:  # continue from earlier HiVT weights (a new schedule)
+        model.load_state_dict(load_first_stage(init).predictor.state_dict(), strict=True)
     adapter = HiVTAdapter()
     make_batch = make_batcher(20, 30)
     tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=5e-4, weight_decay=1e-4)
@@ -63,7 +66,10 @@ def main() -> None:
     ap.add_argument("--work", default="runs/hivt")
     ap.add_argument("--epochs", type=int, default=4)
     ap.add_argument("--head-epochs", type=int, default=5)
-    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--batch-size", type=int, default=32, help="HiVT's batch size")
+    ap.add_argument("--head-batch-size", type=int, default=32)
+    ap.add_argument("--init", default=None,
+                    help="a first_stage folder: HiVT starts from these weights")
     ap.add_argument("--variants", default="both")
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--publish", action="store_true", help="copy weights to examples/hivt/weights")
@@ -82,11 +88,14 @@ def main() -> None:
     tr, ho = list(range(len(train))), list(range(len(train), len(scenes)))
     print(f"{report.summary()}; {len(train)} train / {len(held)} held out")
     if not (work / "first_stage" / "hivt.safetensors").is_file():
-        train_hivt(train, work, args.epochs, args.batch_size)
+        train_hivt(train, work, args.epochs, args.batch_size,
+                   Path(args.init) if args.init else None)
     info = {"adapter": "hivt", "past": 20, "future": 30, "map": "navmap" if map_spec else None,
             "data": "Argoverse 1, first 2,400 of ../shared/data/av1 (natural id order), "
                     "CC BY-NC-SA 4.0; navigation map CC BY-NC 4.0 / OpenStreetMap",
-            "first_stage": f"HiVT-64 port, {args.epochs} epochs", "head_epochs": args.head_epochs}
+            "first_stage": f"HiVT-64 port, {args.epochs} epochs at batch {args.batch_size}"
+                           + (f", starting from {args.init}" if args.init else ""),
+            "head_epochs": args.head_epochs}
     jobs.write_weights_info(work, info)
     first = load_first_stage(work / "first_stage")
     if not (work / "cache" / "index.json").is_file():
@@ -103,7 +112,7 @@ def main() -> None:
         out = work / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
             jobs.train_head(cache, out, jobs.head_config_for(cache, **VARIANTS[name]),
-                            TrainConfig(epochs=args.head_epochs, batch_size=args.batch_size),
+                            TrainConfig(epochs=args.head_epochs, batch_size=args.head_batch_size),
                             indices=tr)
         results[name] = jobs.evaluate_cache(TRNet.from_pretrained(out / "trnet"), cache, ho)
         results_path.write_text(json.dumps(results, indent=2))
