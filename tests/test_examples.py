@@ -36,3 +36,30 @@ def test_hivt_example_end_to_end(shared_data, tmp_path):
     cli = json.loads(res.read_text())
     assert cli["num_samples"] == 4
     assert cli["refined"]["minFDE"] == pytest.approx(r["both"]["refined"]["minFDE"], rel=1e-4)
+
+
+def test_committed_hivt_weights_reproduce_the_documented_evaluation(shared_data, tmp_path,
+                                                                     capsys):
+    """`trnet eval` on the 500 held-out sequences gives the numbers examples/hivt/run.py
+    recorded (examples/hivt/heldout_reference.json, the table in docs/results.md)."""
+    weights = REPO / "examples" / "hivt" / "weights"
+    if not (weights / "weights.json").is_file():
+        pytest.skip("examples/hivt/weights is not written yet")
+    from trnet.cli import main
+
+    res = tmp_path / "out.json"
+    assert main(["eval", "--adapter", "hivt", "--weights", str(weights), "--data",
+                 f"av1:{shared_data / 'av1'}", "--map", f"navmap:{shared_data / 'av1-navmap'}",
+                 "--split", "heldout", "--json", str(res)]) == 0
+    got = json.loads(res.read_text())
+    want = json.loads((REPO / "examples" / "hivt" / "heldout_reference.json").read_text())
+    assert got["num_samples"] == want["num_samples"] == 500
+    for side in ("first_stage", "refined"):
+        for m in ("minADE", "minFDE", "MR", "brier_minFDE"):
+            assert got[side][m] == pytest.approx(want[side][m], rel=1e-5, abs=1e-9), (side, m)
+    # without the map it was trained with, it refuses and names --map
+    capsys.readouterr()
+    assert main(["eval", "--adapter", "hivt", "--weights", str(weights), "--data",
+                 f"av1:{shared_data / 'av1'}", "--limit", "3", "--json",
+                 str(tmp_path / "x.json")]) == 2
+    assert "--map navmap:MAPDIR" in capsys.readouterr().err
