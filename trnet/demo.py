@@ -7,7 +7,8 @@
 3. Writes ``demo.png``: map, histories, ground truth, proposals, refined trajectories and the tube
    of the best mode, for the first held-out targets; and ``results.json``.
 
-``--train`` retrains both stages from scratch on the training split (a few minutes on 2 cores)
+``--train`` retrains both stages from scratch on the training split (about 17 minutes on one
+shared core)
 and writes the new weights to ``OUT/weights``.
 """
 
