@@ -38,6 +38,7 @@ def test_hivt_example_end_to_end(shared_data, tmp_path):
     assert cli["refined"]["minFDE"] == pytest.approx(r["both"]["refined"]["minFDE"], rel=1e-4)
 
 
+@pytest.mark.slow  # about 1-2 minutes: HiVT-64 on 500 sequences; .ci/run runs the slow tests too
 def test_committed_hivt_weights_reproduce_the_documented_evaluation(shared_data, tmp_path,
                                                                      capsys):
     """`trnet eval` on the 500 held-out sequences gives the numbers examples/hivt/run.py
