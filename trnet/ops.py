@@ -25,7 +25,7 @@ import torch
 from torch import Tensor
 
 # Float budget (elements) of one chunk of the coarse pass.
-CHUNK_ELEMENTS = 1 << 23
+CHUNK_ELEMENTS = 1 << 19  # small enough for the temporaries to stay in cache
 
 
 def _check_nonneg(name: str, value: float) -> None:
@@ -37,7 +37,7 @@ def _check_nonneg(name: str, value: float) -> None:
 # Algorithm 1: tubular region pooling
 # --------------------------------------------------------------------------------------------
 def tube_mask(trajectories: Tensor, points: Tensor, radius: float,
-              point_mask: Tensor | None = None, window: int = 5) -> Tensor:
+              point_mask: Tensor | None = None, window: int = 4) -> Tensor:
     """Which map points lie in each proposal's tube (Algorithm 1 as a mask).
 
     Args:
