@@ -174,6 +174,14 @@ def build_out_of_fold_cache(scenes: Sequence[Scene], train_first: Callable[[Sequ
     return write_cache(gen(), out / "cache", meta={"out_of_fold": folds})
 
 
+# The paper's ablation: which attention modules a head uses (TRNetConfig overrides).
+ABLATION_VARIANTS: dict[str, dict[str, bool]] = {
+    "pia": {"use_tqsa": False, "use_pia": True},
+    "tqsa": {"use_tqsa": True, "use_pia": False},
+    "both": {"use_tqsa": True, "use_pia": True},
+}
+
+
 def head_config_for(cache: ProposalCache, **overrides: Any) -> TRNetConfig:
     i = cache.index
     return TRNetConfig(feature_dim=i["feature_dim"], num_modes=i["num_modes"],

@@ -25,8 +25,7 @@ from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
 from trnet.train import TrainConfig
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-VARIANTS = {"pia": dict(use_tqsa=False, use_pia=True), "tqsa": dict(use_tqsa=True, use_pia=False),
-            "both": dict(use_tqsa=True, use_pia=True)}
+VARIANTS = jobs.ABLATION_VARIANTS
 
 
 def main() -> None:

@@ -33,8 +33,7 @@ from trnet.train import TrainConfig, epoch_indices, fit
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[1].parent / "shared" / "data"
-VARIANTS = {"pia": dict(use_tqsa=False, use_pia=True), "tqsa": dict(use_tqsa=True, use_pia=False),
-            "both": dict(use_tqsa=True, use_pia=True)}
+VARIANTS = jobs.ABLATION_VARIANTS
 
 
 def train_hivt(train, out: Path, epochs: int, batch_size: int,  # type: ignore

@@ -24,8 +24,7 @@ from trnet.data.sources import load_scenes, split_key, split_scenes
 from trnet.train import TrainConfig
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "scenarionet"
-VARIANTS = {"pia": dict(use_tqsa=False, use_pia=True), "tqsa": dict(use_tqsa=True, use_pia=False),
-            "both": dict(use_tqsa=True, use_pia=True)}
+VARIANTS = jobs.ABLATION_VARIANTS
 PAST, FUTURE = 5, 12
 
 

@@ -28,8 +28,7 @@ from trnet import TRNet, demo, jobs
 from trnet.cache import ProposalCache
 from trnet.train import TrainConfig
 
-VARIANTS = {"pia": dict(use_tqsa=False, use_pia=True), "tqsa": dict(use_tqsa=True, use_pia=False),
-            "both": dict(use_tqsa=True, use_pia=True)}
+VARIANTS = jobs.ABLATION_VARIANTS
 
 
 def main() -> None:
