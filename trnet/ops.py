@@ -159,7 +159,8 @@ def _tube_mask_grouped(traj: Tensor, pts: Tensor, pmask: Tensor, radius: float,
     traj_p = torch.cat([traj, traj[:, :, -1:].expand(G, T, pad, 2)], 2) if pad else traj
     win = traj_p.reshape(G * T, W, w, 2)
     centres = win.mean(2)  # [G*T,W,2]
-    rad = (win - centres.unsqueeze(2)).norm(dim=-1).amax(2)  # [G*T,W]
+    # the widest window of each trajectory bounds them all: [G*T]
+    rad_max = (win - centres.unsqueeze(2)).norm(dim=-1).flatten(1).amax(1)
     flat_traj = traj.reshape(G * T, F, 2)
     out_lin = out.view(-1)
 
@@ -168,7 +169,6 @@ def _tube_mask_grouped(traj: Tensor, pts: Tensor, pmask: Tensor, radius: float,
     # x and y are kept apart (a trailing dim of 2 makes every elementwise op slow).
     r2 = r * r
     cx, cy = centres.unbind(-1)  # [G*T,W]
-    rad_max = rad.amax(1)  # [G*T]: the widest window of each trajectory
     inner2 = (r - rad_max).clamp(min=0).square()  # surely in below this
     outer2 = (r + rad_max).square()  # surely out at or above this
     fx, fy = flat_traj.unbind(-1)  # [G*T,F]
@@ -197,8 +197,7 @@ def _tube_mask_grouped(traj: Tensor, pts: Tensor, pmask: Tensor, radius: float,
         for k in range(1, W):
             torch.minimum(dmin, (px - cxs[:, k, None]).square_().add_(
                 (py - cys[:, k, None]).square_()), out=dmin)
-        hit = (dmin < inner2[tj, None]) & live
-        hit = hit.view(-1)
+        hit = ((dmin < inner2[tj, None]) & live).view(-1)
         maybe = ((dmin < outer2[tj, None]) & live).view(-1) & ~hit
         # 1-D gathers throughout: index_select is far faster than multi-index advanced indexing
         mf = maybe.nonzero().squeeze(1)  # flat [Pc*run] positions in the band
