@@ -42,7 +42,7 @@ def test_rotation_translation_equivariance(angle, shift):
 def test_padding_agents_and_points_changes_nothing():
     p, s = random_inputs(B=1, N=3, L=30, seed=5)
     m = make_model(p)
-    B, N, M, F, D = 1, 3, p.num_modes, p.horizon, p.feature_dim
+    B, N = 1, 3
     garbage = float("nan")
     pad = 2
 

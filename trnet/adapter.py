@@ -154,4 +154,4 @@ def resolve_adapter(predictor: nn.Module, adapter: Any = None) -> Adapter:
 
 def _is_adapter_object(obj: Any) -> bool:
     # A class instance with __call__ (not a bare function) is taken as a full adapter.
-    return not hasattr(obj, "__code__") and hasattr(type(obj), "__call__")
+    return not hasattr(obj, "__code__") and callable(obj)

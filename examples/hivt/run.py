@@ -67,6 +67,7 @@ def main() -> None:
     ap.add_argument("--head-epochs", type=int, default=5)
     ap.add_argument("--batch-size", type=int, default=32, help="HiVT's batch size")
     ap.add_argument("--head-batch-size", type=int, default=32)
+    ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--init", default=None,
                     help="a first_stage folder: HiVT starts from these weights")
     ap.add_argument("--variants", default="both")
@@ -75,6 +76,7 @@ def main() -> None:
     ap.add_argument("--map", choices=["navmap", "none"], default="navmap",
                     help="'none': HiVT without lanes (the map ablation; pass --variants '')")
     args = ap.parse_args()
+    torch.set_num_threads(args.threads)
     if args.publish and args.map != "navmap":
         ap.error("--publish copies the map-aware weights; drop it with --map none")
     work = Path(args.work)
@@ -127,5 +129,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    torch.set_num_threads(1)
     main()
