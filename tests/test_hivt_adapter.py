@@ -439,3 +439,26 @@ def test_first_stage_folder_round_trip(tmp_path: Path) -> None:
         save_first_stage(m, tmp_path / "x", radius=3)
     with pytest.raises(FileNotFoundError, match="hivt.safetensors"):
         load_first_stage(tmp_path / "empty")
+
+
+def test_first_stage_without_lanes_ignores_the_map(tmp_path: Path) -> None:
+    """``lane_types=[]`` (examples/hivt/run.py --hivt-lanes none): HiVT sees no lanes, so its
+    proposals are those of the same scenes with no map, while the batch keeps its map points."""
+    from trnet.adapters.hivt import save_first_stage
+
+    from trnet.jobs import load_first_stage as load_named
+
+    torch.manual_seed(4)
+    m = HiVT().eval()
+    save_first_stage(m, tmp_path / "blind", lane_types=[])
+    blind = load_named("hivt", tmp_path / "blind")
+    with_map = [synthetic_scene(20 + b, n_agents=6, scene_id=str(b)) for b in range(2)]
+    no_map = [synthetic_scene(20 + b, n_agents=6, scene_id=str(b), with_map=False)
+              for b in range(2)]
+    batch = blind.make_batch(with_map)
+    assert bool(batch.scene.point_mask.any())  # TRNet still has the map
+    p_blind, _ = blind.adapter(blind.predictor, batch)
+    p_nomap, _ = HiVTAdapter()(m, blind.make_batch(no_map))
+    assert_same_proposals(p_blind, p_nomap)
+    p_lanes, _ = HiVTAdapter()(m, batch)  # the lanes do change this HiVT's output
+    assert not torch.equal(p_lanes.trajectories, p_blind.trajectories)

@@ -37,12 +37,13 @@ VARIANTS = jobs.ABLATION_VARIANTS
 
 
 def train_hivt(train, out: Path, epochs: int, batch_size: int,  # type: ignore
-               init: Path | None = None) -> None:
+               init: Path | None = None, lanes: bool = True) -> None:
     torch.manual_seed(0)
     model = HiVT(HiVTConfig(embed_dim=64))
     if init is not None:  # continue from earlier HiVT weights (a new schedule)
         model.load_state_dict(load_first_stage(init).predictor.state_dict(), strict=True)
-    adapter = HiVTAdapter()
+    lane_opts = {} if lanes else {"lane_types": []}
+    adapter = HiVTAdapter(**lane_opts)
     make_batch = make_batcher(20, 30)
     tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=5e-4, weight_decay=1e-4)
 
@@ -57,7 +58,15 @@ def train_hivt(train, out: Path, epochs: int, batch_size: int,  # type: ignore
 
     fit(model, loss, batches, -(-len(train) // batch_size), out / "hivt_train", tcfg,
         count=lambda b: b.batch_size)
-    save_first_stage(model.eval(), out / "first_stage")
+    save_first_stage(model.eval(), out / "first_stage", **lane_opts)
+
+
+def copy_first_stage(src: Path, out: Path, lanes: bool) -> None:
+    """Use trained HiVT weights as they are (no training); ``lanes=False`` keeps HiVT blind to
+    the map while the scenes, and so TRNet's tube attention, still have it."""
+    first = load_first_stage(src)
+    save_first_stage(first.predictor.eval(), out / "first_stage",
+                     **({} if lanes else {"lane_types": []}))
 
 
 def main() -> None:
@@ -70,6 +79,10 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     ap.add_argument("--init", default=None,
                     help="a first_stage folder: HiVT starts from these weights")
+    ap.add_argument("--first-stage", default=None,
+                    help="a first_stage folder used as it is (HiVT is not trained)")
+    ap.add_argument("--hivt-lanes", choices=["map", "none"], default="map",
+                    help="'none': HiVT gets no lanes, but the scenes keep the map for TRNet")
     ap.add_argument("--variants", default="both")
     ap.add_argument("--limit", type=int, default=None)
     ap.add_argument("--publish", action="store_true", help="copy weights to examples/hivt/weights")
@@ -88,14 +101,22 @@ def main() -> None:
     scenes = train + held
     tr, ho = list(range(len(train))), list(range(len(train), len(scenes)))
     print(f"{report.summary()}; {len(train)} train / {len(held)} held out")
+    if args.first_stage and args.init:
+        ap.error("--first-stage uses weights as they are; --init trains from them: pick one")
+    lanes = args.hivt_lanes == "map"
     if not (work / "first_stage" / "hivt.safetensors").is_file():
-        train_hivt(train, work, args.epochs, args.batch_size,
-                   Path(args.init) if args.init else None)
+        if args.first_stage:
+            copy_first_stage(Path(args.first_stage), work, lanes)
+        else:
+            train_hivt(train, work, args.epochs, args.batch_size,
+                       Path(args.init) if args.init else None, lanes)
     info = {"adapter": "hivt", "past": 20, "future": 30, "map": "navmap" if map_spec else None,
             "data": "Argoverse 1, first 2,400 of ../shared/data/av1 (natural id order), "
                     "CC BY-NC-SA 4.0; navigation map CC BY-NC 4.0 / OpenStreetMap",
-            "first_stage": f"HiVT-64 port, {args.epochs} epochs at batch {args.batch_size}"
-                           + (f", starting from {args.init}" if args.init else ""),
+            "first_stage": (f"HiVT-64 port from {args.first_stage}" if args.first_stage else
+                            f"HiVT-64 port, {args.epochs} epochs at batch {args.batch_size}"
+                            + (f", starting from {args.init}" if args.init else ""))
+                           + ("" if lanes else ", without lanes"),
             "head_epochs": args.head_epochs}
     jobs.write_weights_info(work, info)
     first = load_first_stage(work / "first_stage")
@@ -106,7 +127,8 @@ def main() -> None:
     results_path = work / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     results["first_stage"] = jobs.evaluate_cache(None, cache, ho)
-    results["counts"] = {"train": len(tr), "heldout": len(ho), "hivt_epochs": args.epochs}
+    results["counts"] = {"train": len(tr), "heldout": len(ho),
+                         "hivt_epochs": None if args.first_stage else args.epochs}
     results_path.write_text(json.dumps(results, indent=2))
     print("first stage", json.dumps(results["first_stage"]))
     for name in filter(None, args.variants.split(",")):
