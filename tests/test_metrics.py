@@ -11,7 +11,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trnet.metrics import ForecastMetrics, evaluate, evaluate_many, per_sample
+from trnet.metrics import ForecastMetrics, evaluate, evaluate_many, paired_bootstrap, per_sample
 
 KEYS = ("minADE", "minFDE", "MR", "brier_minFDE")
 
@@ -385,3 +385,61 @@ def test_forecast_metrics_config_is_validated():
         ForecastMetrics(convention="waymo")
     with pytest.raises(ValueError, match="ks"):
         evaluate_many(TRAJ, SCORES, FUTURE, ks=(6, 6))
+
+
+# --- paired bootstrap ---------------------------------------------------------------------------
+def test_paired_bootstrap_identical_predictors_show_no_change():
+    a = torch.rand(50, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    r = paired_bootstrap(a, a.clone(), resamples=500)
+    assert r["change"] == 0.0 and r["ci"] == [0.0, 0.0] and r["p_no_gain"] == 1.0
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 10_000), st.floats(0.5, 0.99))
+def test_paired_bootstrap_constant_ratio_is_exact(seed, ratio):
+    # b = ratio * a in every sample: every resample gives the same relative change
+    a = torch.rand(30, generator=torch.Generator().manual_seed(seed), dtype=torch.float64) + 0.1
+    r = paired_bootstrap(a, a * ratio, resamples=300, seed=seed)
+    assert r["change"] == pytest.approx(ratio - 1, abs=1e-12)
+    # each resample's mean(b - a) / full mean(a) brackets the full-sample change
+    assert r["ci"][0] <= r["change"] + 1e-12 and r["ci"][1] >= r["change"] - 1e-12
+    assert r["ci"][1] < 0 and r["p_no_gain"] == 0.0
+
+
+def test_paired_bootstrap_hand_computed_two_samples():
+    # a = [1, 3], b = [1, 1]: resampled mean(b - a) is 0 (both picks sample 0, p = 1/4),
+    # -1 (one of each, p = 1/2) or -2 (both sample 1, p = 1/4); mean(a) = 2
+    r = paired_bootstrap(np.array([1.0, 3.0]), np.array([1.0, 1.0]), resamples=40_000, seed=3)
+    assert r["change"] == -0.5
+    assert r["ci"] == [-1.0, 0.0]
+    assert r["p_no_gain"] == pytest.approx(0.25, abs=0.01)
+    misses = paired_bootstrap(torch.tensor([True, False]), torch.tensor([False, False]),
+                              resamples=100)
+    assert misses["change"] == -1.0  # bools count as 0/1
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"a": torch.ones(3), "b": torch.ones(4)}, "same length"),
+    ({"a": torch.ones(0), "b": torch.ones(0)}, "non-empty"),
+    ({"a": torch.ones(2, 2), "b": torch.ones(2, 2)}, "1-D"),
+    ({"a": torch.tensor([1.0, float("nan")]), "b": torch.ones(2)}, "^a: expected finite"),
+    ({"a": torch.ones(2), "b": torch.ones(2), "resamples": 0}, "resamples"),
+    ({"a": torch.ones(2), "b": torch.ones(2), "level": 1.0}, "level"),
+])
+def test_paired_bootstrap_bad_inputs(kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        paired_bootstrap(**kwargs)
+
+
+def test_forecast_metrics_samples_match_per_sample():
+    g = torch.Generator().manual_seed(2)
+    traj, scores = torch.randn(7, 3, 5, 2, generator=g), torch.rand(7, 3, generator=g)
+    fut = torch.randn(7, 5, 2, generator=g)
+    m = ForecastMetrics(k=2)
+    m.update(traj[:3], scores[:3], fut[:3])
+    m.update(traj[3:], scores[3:], fut[3:])
+    ref = per_sample(traj, scores, fut, k=2)
+    s = m.samples()
+    assert torch.equal(s["minFDE"], ref.min_fde) and torch.equal(s["MR"], ref.miss.double())
+    assert torch.equal(s["minADE"], ref.min_ade) and torch.equal(s["brier_minFDE"], ref.brier_fde)
+    assert ForecastMetrics().samples()["minFDE"].numel() == 0

@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 from helpers import random_inputs
 
@@ -119,3 +120,25 @@ def test_evaluate_cache_reports_both_stages(tmp_path):
     want = evaluate(b.proposals.trajectories[tm], b.proposals.scores[tm], b.future[tm], k=3)
     assert abs(r["first_stage"]["minFDE"] - want["minFDE"]) < 1e-9
     assert "minFDE" in jobs.format_table(r)
+
+
+def test_cache_metrics_pairs_heads_on_the_same_samples(tmp_path):
+    make_cache(tmp_path / "cache")
+    c = ProposalCache(tmp_path / "cache")
+    torch.manual_seed(1)
+    head = TRNet(jobs.head_config_for(c, d_model=16, num_heads=2))
+    ms = jobs.cache_metrics({"first": None, "same": None, "both": head}, c, ks=(3,))
+    # one pass gives what evaluate_cache gives, sample for sample
+    r = jobs.evaluate_cache(head, c, ks=(3,))
+    assert ms["first"][3].compute()["minFDE"] == r["first_stage"]["minFDE"]
+    assert ms["both"][3].compute()["minFDE"] == r["refined"]["minFDE"]
+    s_first, s_same = ms["first"][3].samples(), ms["same"][3].samples()
+    assert all(torch.equal(s_first[m], s_same[m]) for m in s_first)
+    paired = jobs.paired_comparison(ms, pairs=[("first", "same"), ("first", "both"),
+                                               ("first", "absent")], k=3, resamples=200)
+    assert set(paired) == {"same vs first", "both vs first"}  # absent names are skipped
+    assert paired["same vs first"]["minFDE"]["change"] == 0.0
+    sb = ms["both"][3].samples()["minFDE"]
+    assert paired["both vs first"]["minFDE"]["change"] == pytest.approx(
+        float((sb - s_first["minFDE"]).mean() / s_first["minFDE"].mean()))
+    assert "both vs first" in jobs.format_paired(paired)

@@ -252,20 +252,70 @@ def summarise(first: dict[int, ForecastMetrics], refined: dict[int, ForecastMetr
 
 
 @torch.no_grad()
+def cache_metrics(heads: dict[str, nn.Module | None], cache: ProposalCache,
+                  indices: Sequence[int] | None = None, convention: str = "argoverse",
+                  ks: Sequence[int] = (6, 1), batch_size: int = 64
+                  ) -> dict[str, dict[int, ForecastMetrics]]:
+    """Metrics of several heads on the same cached scenes, in one pass over the cache:
+    ``{name: {k: ForecastMetrics}}`` on the target agents; a ``None`` head is the first stage.
+    The per-sample values (``ForecastMetrics.samples()``) are paired across heads, which is
+    what :func:`trnet.metrics.paired_bootstrap` needs."""
+    out = {name: new_metrics(convention, ks) for name in heads}
+    for h in heads.values():
+        if h is not None:
+            h.eval()
+    for b in cache.batches(batch_size, indices):
+        p = b.proposals
+        for name, h in heads.items():
+            traj, scores = (p.trajectories, p.scores) if h is None else _refine(h, p, b.scene)
+            _update(out[name], traj, scores, b.future, b.future_mask, p.target_mask)
+    return out
+
+
+def _refine(head: nn.Module, p: Any, scene: Any) -> tuple[torch.Tensor, torch.Tensor]:
+    r = head(p, scene)
+    return r.trajectories, r.scores
+
+
 def evaluate_cache(head: nn.Module | None, cache: ProposalCache,
                    indices: Sequence[int] | None = None, convention: str = "argoverse",
                    ks: Sequence[int] = (6, 1), batch_size: int = 64) -> dict:
     """First stage vs refined metrics on the target agents of cached scenes."""
-    first, refined = new_metrics(convention, ks), new_metrics(convention, ks)
-    if head is not None:
-        head.eval()
-    for b in cache.batches(batch_size, indices):
-        p = b.proposals
-        _update(first, p.trajectories, p.scores, b.future, b.future_mask, p.target_mask)
-        if head is not None:
-            r = head(p, b.scene)
-            _update(refined, r.trajectories, r.scores, b.future, b.future_mask, p.target_mask)
-    return summarise(first, refined if head is not None else first, ks, convention)
+    heads = {"first": None} if head is None else {"first": None, "refined": head}
+    ms = cache_metrics(heads, cache, indices, convention, ks, batch_size)
+    return summarise(ms["first"], ms.get("refined", ms["first"]), ks, convention)
+
+
+ABLATION_PAIRS = (("first", "both"), ("pia", "tqsa"), ("tqsa", "both"))
+
+
+def paired_comparison(ms: dict[str, dict[int, ForecastMetrics]],
+                      pairs: Sequence[tuple[str, str]] = ABLATION_PAIRS, k: int = 6,
+                      metrics: Sequence[str] = ("minFDE", "MR"), resamples: int = 10_000,
+                      seed: int = 0) -> dict:
+    """Paired bootstraps (:func:`trnet.metrics.paired_bootstrap`) between the heads of
+    :func:`cache_metrics`: ``{"B vs A": {metric: {"change", "ci", "p_no_gain", ...}}}`` for each
+    ``(A, B)`` in ``pairs`` whose two names are both present (negative change: B is better)."""
+    from trnet.metrics import paired_bootstrap
+
+    out = {}
+    for a, b in pairs:
+        if a in ms and b in ms:
+            sa, sb = ms[a][k].samples(), ms[b][k].samples()
+            out[f"{b} vs {a}"] = {m: paired_bootstrap(sa[m], sb[m], resamples, seed=seed)
+                                  for m in metrics}
+    return out
+
+
+def format_paired(paired: dict) -> str:
+    """One line per comparison and metric of :func:`paired_comparison`."""
+    lines = []
+    for pair, per_metric in paired.items():
+        for m, r in per_metric.items():
+            lo, hi = r["ci"]
+            lines.append(f"{pair:16s} {m:8s} {r['change'] * 100:+7.2f}%   95% CI "
+                         f"[{lo * 100:+.2f}%, {hi * 100:+.2f}%]   P(no gain) {r['p_no_gain']:.3f}")
+    return "\n".join(lines)
 
 
 def _update(ms: dict[int, ForecastMetrics], traj, scores, future, fmask, tmask) -> None:  # type: ignore

@@ -347,6 +347,16 @@ class ForecastMetrics:
         """The metrics over every sample seen since the last :meth:`reset`."""
         return _reduce(self._parts)
 
+    def samples(self) -> dict[str, Tensor]:
+        """The per-sample values seen so far, concatenated: ``{"minADE", "minFDE", "MR",
+        "brier_minFDE"}``, each ``[S']`` float64 (``MR``: 1.0 for a miss), in update order."""
+        def cat(name: str) -> Tensor:
+            return (torch.cat([getattr(p, name) for p in self._parts]) if self._parts
+                    else torch.zeros(0, dtype=torch.float64))
+
+        return {"minADE": cat("min_ade"), "minFDE": cat("min_fde"),
+                "MR": cat("miss").to(torch.float64), "brier_minFDE": cat("brier_fde")}
+
     def reset(self) -> None:
         self._parts = []
 
@@ -357,3 +367,47 @@ class ForecastMetrics:
     def __repr__(self) -> str:
         return (f"ForecastMetrics(k={self.k}, miss_threshold={self.miss_threshold}, "
                 f"convention={self.convention!r}, num_samples={self.num_samples})")
+
+
+def paired_bootstrap(a: ArrayLike, b: ArrayLike, resamples: int = 10_000, level: float = 0.95,
+                     seed: int = 0) -> dict:
+    """How much lower ``b``'s mean is than ``a``'s, with a paired bootstrap interval.
+
+    ``a`` and ``b`` are per-sample values of one metric (lower is better; bool misses count as
+    0/1) for two predictors on the *same* ``S`` samples, e.g. from
+    :meth:`ForecastMetrics.samples`. Each resample draws ``S`` sample indices with replacement
+    and takes the mean of ``b - a`` over them.
+
+    Returns:
+        ``"change"``: ``mean(b - a) / mean(a)`` (negative: ``b`` is better; NaN if
+        ``mean(a) == 0``); ``"ci"``: the ``level`` percentile interval of the resampled
+        ``mean(b - a)``, divided by the same full-sample ``mean(a)``; ``"p_no_gain"``: the
+        fraction of resamples in which ``mean(b - a) >= 0``; ``"num_samples"``, ``"resamples"``.
+    """
+    def values(name: str, x: ArrayLike) -> Tensor:
+        t = _to_tensor(name, x)
+        return _as_float64(name, t.to(torch.float64) if t.dtype == torch.bool else t)
+
+    a64, b64 = values("a", a), values("b", b)
+    if a64.dim() != 1 or a64.shape != b64.shape or a64.numel() == 0:
+        _fail("a, b", "two non-empty 1-D arrays of the same length (paired samples)",
+              f"shapes {tuple(a64.shape)} and {tuple(b64.shape)}")
+    for name, t in (("a", a64), ("b", b64)):
+        if not bool(torch.isfinite(t).all()):
+            _first_bad(name, ~torch.isfinite(t), "finite values")
+    if isinstance(resamples, bool) or not isinstance(resamples, int) or resamples < 1:
+        _fail("resamples", "a positive integer", repr(resamples))
+    if not 0.0 < float(level) < 1.0:
+        _fail("level", "a probability strictly between 0 and 1", repr(level))
+    diff = b64 - a64
+    n = diff.numel()
+    g = torch.Generator().manual_seed(int(seed))
+    means = torch.cat([diff[torch.randint(0, n, (min(1000, resamples - i), n), generator=g)]
+                       .mean(1) for i in range(0, resamples, 1000)])
+    tail = (1.0 - float(level)) / 2
+    lo, hi = torch.quantile(means, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
+    base = _mean(a64)
+    scale = (1.0 / base) if base != 0 else math.nan
+    return {"change": _mean(diff) * scale, "ci": [lo * scale, hi * scale],
+            "p_no_gain": float((means >= 0).double().mean()), "num_samples": n,
+            "resamples": resamples}

@@ -141,6 +141,13 @@ def main() -> None:
         results_path.write_text(json.dumps(results, indent=2))
         print(name)
         print(jobs.format_table(results[name]))
+    names = list(filter(None, args.variants.split(",")))
+    if names:  # paired bootstraps over the held-out targets: is a difference resolved?
+        heads = {"first": None, **{n: TRNet.from_pretrained(work / f"head_{n}" / "trnet")
+                                   for n in names}}
+        results["paired"] = jobs.paired_comparison(jobs.cache_metrics(heads, cache, ho))
+        results_path.write_text(json.dumps(results, indent=2))
+        print(jobs.format_paired(results["paired"]))
     if args.publish:
         dest = HERE / "weights"
         dest.mkdir(exist_ok=True)
