@@ -36,6 +36,20 @@ def test_hivt_example_end_to_end(shared_data, tmp_path):
     cli = json.loads(res.read_text())
     assert cli["num_samples"] == 4
     assert cli["refined"]["minFDE"] == pytest.approx(r["both"]["refined"]["minFDE"], rel=1e-4)
+    # the run writes paired bootstraps between its heads and the first stage
+    paired = r["paired"]["both vs first"]["minFDE"]
+    want = (r["both"]["refined"]["minFDE"] / r["both"]["first_stage"]["minFDE"]) - 1
+    assert paired["change"] == pytest.approx(want, rel=1e-9) and paired["num_samples"] == 4
+    # --first-stage reuses those weights untrained; --hivt-lanes none makes HiVT blind to the map
+    blind = tmp_path / "blind"
+    run(["examples/hivt/run.py", "--work", str(blind), "--first-stage",
+         str(tmp_path / "first_stage"), "--hivt-lanes", "none", "--head-epochs", "1",
+         "--limit", "20", "--variants", "pia"])
+    assert json.loads((blind / "first_stage" / "hivt_adapter.json").read_text()) == {
+        "lane_types": []}
+    rb = json.loads((blind / "results.json").read_text())
+    assert rb["counts"]["hivt_epochs"] is None and "pia vs first" in rb["paired"]
+    assert rb["pia"]["first_stage"]["minFDE"] != r["both"]["first_stage"]["minFDE"]  # no lanes
 
 
 @pytest.mark.slow  # about 1-2 minutes: HiVT-64 on 500 sequences; .ci/run runs the slow tests too
@@ -64,3 +78,21 @@ def test_committed_hivt_weights_reproduce_the_documented_evaluation(shared_data,
                  f"av1:{shared_data / 'av1'}", "--limit", "3", "--json",
                  str(tmp_path / "x.json")]) == 2
     assert "--map navmap:MAPDIR" in capsys.readouterr().err
+
+
+def test_av1_ablation_example_end_to_end(shared_data, tmp_path):
+    run(["examples/av1/run_ablation.py", "--work", str(tmp_path), "--limit", "20",
+         "--first-epochs", "1", "--head-epochs", "1"])
+    r = json.loads((tmp_path / "results.json").read_text())
+    assert set(r) == {"baseline_navmap", "baseline_none"}
+    nav = r["baseline_navmap"]
+    assert nav["counts"] == {**nav["counts"], "train": 16, "heldout": 4}
+    for name in ("pia", "tqsa", "both"):
+        assert nav[name]["num_samples"] == 4
+        assert nav[name]["first_stage"] == nav["first_stage"]["first_stage"]
+    assert set(nav["paired"]) == {"pia vs first", "tqsa vs first", "both vs first",
+                                  "tqsa vs pia", "both vs tqsa"}
+    change = nav["paired"]["both vs first"]["minFDE"]["change"]
+    want = nav["both"]["refined"]["minFDE"] / nav["first_stage"]["first_stage"]["minFDE"] - 1
+    assert change == pytest.approx(want, rel=1e-9)
+    assert "pia" not in r["baseline_none"]  # heads only on the map-aware first stage

@@ -286,7 +286,8 @@ def evaluate_cache(head: nn.Module | None, cache: ProposalCache,
     return summarise(ms["first"], ms.get("refined", ms["first"]), ks, convention)
 
 
-ABLATION_PAIRS = (("first", "both"), ("pia", "tqsa"), ("tqsa", "both"))
+ABLATION_PAIRS = (("first", "pia"), ("first", "tqsa"), ("first", "both"), ("pia", "tqsa"),
+                  ("tqsa", "both"))
 
 
 def paired_comparison(ms: dict[str, dict[int, ForecastMetrics]],

@@ -7,7 +7,8 @@
 2. Cache its frozen proposals on all 2,900 sequences.
 3. Train TRNet heads on the 2,400 cached training scenes: +PIA, +TQSA, both (map first stage).
 4. Evaluate on the 500 held-out sequences (argoverse convention, k=6 and k=1) and write
-   ``results.json`` plus a markdown table. Every step resumes where it stopped.
+   ``results.json`` plus a markdown table, with paired bootstrap intervals between the heads.
+   Every step resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ from pathlib import Path
 
 import torch
 
-from trnet import jobs
+from trnet import TRNet, jobs
 from trnet.baseline import BaselineConfig
 from trnet.cache import ProposalCache
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
@@ -46,10 +47,9 @@ def main() -> None:
 
     for map_kind in args.maps.split(","):
         map_spec = f"navmap:{args.map}" if map_kind == "navmap" else None
-        scenes, report = load_scenes(f"av1:{args.data}", map_spec, past=20, future=30)
+        scenes, report = load_scenes(f"av1:{args.data}", map_spec, past=20, future=30,
+                                     limit=args.limit, progress=False)
         print(f"[{map_kind}] {report.summary()}")
-        if args.limit:
-            scenes = scenes[: args.limit]
         n_train = AV1_SPLIT[0] if len(scenes) == sum(AV1_SPLIT) else int(len(scenes) * 0.8)
         train, held = split_scenes(scenes, n_train)  # natural id order: 2,400 / 500
         scenes = train + held
@@ -76,6 +76,7 @@ def main() -> None:
         results_path.write_text(json.dumps(results, indent=2))
         if map_kind != "navmap" and "navmap" in args.maps:
             continue  # heads only on the map-aware first stage (TQSA needs the map)
+        heads = {"first": None}
         for name in args.variants.split(","):
             out = run / f"head_{name}"
             if not (out / "trnet" / "trnet.safetensors").is_file():
@@ -83,12 +84,15 @@ def main() -> None:
                 jobs.train_head(cache, out, hcfg,
                                 TrainConfig(epochs=args.head_epochs, batch_size=args.batch_size),
                                 indices=train_idx)
-            from trnet import TRNet
-
-            head = TRNet.from_pretrained(out / "trnet")
+            heads[name] = head = TRNet.from_pretrained(out / "trnet")
             results[key][name] = jobs.evaluate_cache(head, cache, held_idx)
             results_path.write_text(json.dumps(results, indent=2))
             print(name, json.dumps(results[key][name]["refined"]))
+        # paired bootstraps over the held-out targets: is a difference resolved?
+        results[key]["paired"] = jobs.paired_comparison(jobs.cache_metrics(heads, cache,
+                                                                           held_idx))
+        results_path.write_text(json.dumps(results, indent=2))
+        print(jobs.format_paired(results[key]["paired"]))
     print(f"wrote {results_path}")
 
 
