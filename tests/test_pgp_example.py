@@ -264,7 +264,10 @@ def test_committed_weights_evaluate_through_the_cli(tmp_path):
         return out
 
     got, want = flat(r), flat(expected)
-    assert got.keys() == want.keys()
+    # the reference predates the "paired" bootstrap; everything else is the same set of keys
+    assert {k for k in got if not k.startswith("paired/")} == want.keys()
+    change = r["refined"]["minFDE"] / r["first_stage"]["minFDE"] - 1
+    assert r["paired"]["minFDE"]["change"] == pytest.approx(change, rel=1e-9)
     for key, v in want.items():  # float summation order may differ between processes
         assert got[key] == (pytest.approx(v, rel=1e-6, abs=1e-9)
                             if isinstance(v, float) else v), key

@@ -120,6 +120,12 @@ def test_evaluate_cache_reports_both_stages(tmp_path):
     want = evaluate(b.proposals.trajectories[tm], b.proposals.scores[tm], b.future[tm], k=3)
     assert abs(r["first_stage"]["minFDE"] - want["minFDE"]) < 1e-9
     assert "minFDE" in jobs.format_table(r)
+    # and the paired bootstrap of refined against first stage comes with it
+    change = r["refined"]["minFDE"] / r["first_stage"]["minFDE"] - 1
+    assert r["paired"]["minFDE"]["change"] == pytest.approx(change, rel=1e-9)
+    assert r["paired"]["MR"]["num_samples"] == 12
+    assert "paired bootstrap 95% CI" in jobs.format_table(r)
+    assert "paired" not in jobs.evaluate_cache(None, c, ks=(3, 1))
 
 
 def test_cache_metrics_pairs_heads_on_the_same_samples(tmp_path):

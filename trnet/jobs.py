@@ -283,7 +283,19 @@ def evaluate_cache(head: nn.Module | None, cache: ProposalCache,
     """First stage vs refined metrics on the target agents of cached scenes."""
     heads = {"first": None} if head is None else {"first": None, "refined": head}
     ms = cache_metrics(heads, cache, indices, convention, ks, batch_size)
-    return summarise(ms["first"], ms.get("refined", ms["first"]), ks, convention)
+    if head is None:
+        return summarise(ms["first"], ms["first"], ks, convention)
+    return _with_paired(summarise(ms["first"], ms["refined"], ks, convention), ms, ks)
+
+
+def _with_paired(result: dict, ms: dict[str, dict[int, ForecastMetrics]],
+                 ks: Sequence[int]) -> dict:
+    """Add ``result["paired"]``: the paired bootstrap of refined against first stage, for
+    minFDE and MR at the main ``k`` (nothing when there are no samples)."""
+    if result["num_samples"]:
+        result["paired"] = paired_comparison(ms, [("first", "refined")], k=ks[0])[
+            "refined vs first"]
+    return result
 
 
 ABLATION_PAIRS = (("first", "pia"), ("first", "tqsa"), ("first", "both"), ("pia", "tqsa"),
@@ -343,7 +355,7 @@ def evaluate_two_stage(first: FirstStage, head: TRNet, scenes: Sequence[Scene],
         r = head(p, scene)
         _update(fm, p.trajectories, p.scores, fut, fmask, p.target_mask)
         _update(rm, r.trajectories, r.scores, fut, fmask, p.target_mask)
-    return summarise(fm, rm, ks, convention)
+    return _with_paired(summarise(fm, rm, ks, convention), {"first": fm, "refined": rm}, ks)
 
 
 def format_table(result: dict) -> str:
@@ -358,4 +370,9 @@ def format_table(result: dict) -> str:
             a, b = f[name], r[name]
             ch = f"{(b - a) / a * 100:+.1f}%" if a else "n/a"
             lines.append(f"{name + str(k):<16}{a:>12.4f}{b:>12.4f}{ch:>10}")
+    for name, r in result.get("paired", {}).items():
+        lo, hi = r["ci"]
+        lines.append(f"{name + str(result['k'])} change {r['change'] * 100:+.2f}%: paired "
+                     f"bootstrap 95% CI [{lo * 100:+.2f}%, {hi * 100:+.2f}%], P(no gain) "
+                     f"{r['p_no_gain']:.3f}")
     return "\n".join(lines)

@@ -402,8 +402,9 @@ def paired_bootstrap(a: ArrayLike, b: ArrayLike, resamples: int = 10_000, level:
     diff = b64 - a64
     n = diff.numel()
     g = torch.Generator().manual_seed(int(seed))
-    means = torch.cat([diff[torch.randint(0, n, (min(1000, resamples - i), n), generator=g)]
-                       .mean(1) for i in range(0, resamples, 1000)])
+    rows = max(1, (1 << 22) // n)  # resamples per chunk: at most ~4M indices at a time
+    means = torch.cat([diff[torch.randint(0, n, (min(rows, resamples - i), n), generator=g)]
+                       .mean(1) for i in range(0, resamples, rows)])
     tail = (1.0 - float(level)) / 2
     lo, hi = torch.quantile(means, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
     base = _mean(a64)
