@@ -267,14 +267,9 @@ def cache_metrics(heads: dict[str, nn.Module | None], cache: ProposalCache,
     for b in cache.batches(batch_size, indices):
         p = b.proposals
         for name, h in heads.items():
-            traj, scores = (p.trajectories, p.scores) if h is None else _refine(h, p, b.scene)
-            _update(out[name], traj, scores, b.future, b.future_mask, p.target_mask)
+            r = p if h is None else h(p, b.scene)  # Proposals or Refined
+            _update(out[name], r.trajectories, r.scores, b.future, b.future_mask, p.target_mask)
     return out
-
-
-def _refine(head: nn.Module, p: Any, scene: Any) -> tuple[torch.Tensor, torch.Tensor]:
-    r = head(p, scene)
-    return r.trajectories, r.scores
 
 
 def evaluate_cache(head: nn.Module | None, cache: ProposalCache,

@@ -42,8 +42,7 @@ def train_hivt(train, out: Path, epochs: int, batch_size: int,  # type: ignore
     model = HiVT(HiVTConfig(embed_dim=64))
     if init is not None:  # continue from earlier HiVT weights (a new schedule)
         model.load_state_dict(load_first_stage(init).predictor.state_dict(), strict=True)
-    lane_opts = {} if lanes else {"lane_types": []}
-    adapter = HiVTAdapter(**lane_opts)
+    adapter = HiVTAdapter(**lane_options(lanes))
     make_batch = make_batcher(20, 30)
     tcfg = TrainConfig(epochs=epochs, batch_size=batch_size, lr=5e-4, weight_decay=1e-4)
 
@@ -58,15 +57,19 @@ def train_hivt(train, out: Path, epochs: int, batch_size: int,  # type: ignore
 
     fit(model, loss, batches, -(-len(train) // batch_size), out / "hivt_train", tcfg,
         count=lambda b: b.batch_size)
-    save_first_stage(model.eval(), out / "first_stage", **lane_opts)
+    save_first_stage(model.eval(), out / "first_stage", **lane_options(lanes))
+
+
+def lane_options(lanes: bool) -> dict:
+    """HiVT adapter options: ``lanes=False`` keeps HiVT blind to the map, while the scenes, and
+    so TRNet's tube attention, still have it."""
+    return {} if lanes else {"lane_types": []}
 
 
 def copy_first_stage(src: Path, out: Path, lanes: bool) -> None:
-    """Use trained HiVT weights as they are (no training); ``lanes=False`` keeps HiVT blind to
-    the map while the scenes, and so TRNet's tube attention, still have it."""
-    first = load_first_stage(src)
-    save_first_stage(first.predictor.eval(), out / "first_stage",
-                     **({} if lanes else {"lane_types": []}))
+    """Use trained HiVT weights as they are (no training)."""
+    save_first_stage(load_first_stage(src).predictor.eval(), out / "first_stage",
+                     **lane_options(lanes))
 
 
 def main() -> None:
@@ -89,6 +92,8 @@ def main() -> None:
     ap.add_argument("--map", choices=["navmap", "none"], default="navmap",
                     help="'none': HiVT without lanes (the map ablation; pass --variants '')")
     args = ap.parse_args()
+    if args.first_stage and args.init:
+        ap.error("--first-stage uses weights as they are; --init trains from them: pick one")
     torch.set_num_threads(args.threads)
     if args.publish and args.map != "navmap":
         ap.error("--publish copies the map-aware weights; drop it with --map none")
@@ -101,8 +106,6 @@ def main() -> None:
     scenes = train + held
     tr, ho = list(range(len(train))), list(range(len(train), len(scenes)))
     print(f"{report.summary()}; {len(train)} train / {len(held)} held out")
-    if args.first_stage and args.init:
-        ap.error("--first-stage uses weights as they are; --init trains from them: pick one")
     lanes = args.hivt_lanes == "map"
     if not (work / "first_stage" / "hivt.safetensors").is_file():
         if args.first_stage:
@@ -131,20 +134,19 @@ def main() -> None:
                          "hivt_epochs": None if args.first_stage else args.epochs}
     results_path.write_text(json.dumps(results, indent=2))
     print("first stage", json.dumps(results["first_stage"]))
+    heads = {"first": None}
     for name in filter(None, args.variants.split(",")):
         out = work / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
             jobs.train_head(cache, out, jobs.head_config_for(cache, **VARIANTS[name]),
                             TrainConfig(epochs=args.head_epochs, batch_size=args.head_batch_size),
                             indices=tr)
-        results[name] = jobs.evaluate_cache(TRNet.from_pretrained(out / "trnet"), cache, ho)
+        heads[name] = TRNet.from_pretrained(out / "trnet")
+        results[name] = jobs.evaluate_cache(heads[name], cache, ho)
         results_path.write_text(json.dumps(results, indent=2))
         print(name)
         print(jobs.format_table(results[name]))
-    names = list(filter(None, args.variants.split(",")))
-    if names:  # paired bootstraps over the held-out targets: is a difference resolved?
-        heads = {"first": None, **{n: TRNet.from_pretrained(work / f"head_{n}" / "trnet")
-                                   for n in names}}
+    if len(heads) > 1:  # paired bootstraps over the held-out targets: is a difference resolved?
         results["paired"] = jobs.paired_comparison(jobs.cache_metrics(heads, cache, ho))
         results_path.write_text(json.dumps(results, indent=2))
         print(jobs.format_paired(results["paired"]))
