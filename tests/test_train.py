@@ -148,3 +148,22 @@ def test_cache_metrics_pairs_heads_on_the_same_samples(tmp_path):
     assert paired["both vs first"]["minFDE"]["change"] == pytest.approx(
         float((sb - s_first["minFDE"]).mean() / s_first["minFDE"].mean()))
     assert "both vs first" in jobs.format_paired(paired)
+
+
+def test_evaluate_heads_is_evaluate_cache_per_head_in_one_pass(tmp_path):
+    make_cache(tmp_path / "cache")
+    c = ProposalCache(tmp_path / "cache")
+    heads = {}
+    for seed, name in enumerate(("pia", "both")):
+        torch.manual_seed(seed)
+        heads[name] = TRNet(jobs.head_config_for(c, d_model=16, num_heads=2))
+    per_head, comparisons = jobs.evaluate_heads(heads, c, ks=(3, 1))
+    def same(x, y):  # NaN-aware (MR is all zeros here, so its relative change is NaN)
+        return json.dumps(x, sort_keys=True) == json.dumps(y, sort_keys=True)
+
+    for name, head in heads.items():
+        assert same(per_head[name], jobs.evaluate_cache(head, c, ks=(3, 1)))
+    # ABLATION_PAIRS restricted to the heads present; each head vs first also sits in its result
+    assert set(comparisons) == {"pia vs first", "both vs first"}
+    assert same(comparisons["both vs first"], per_head["both"]["paired"])
+    assert "paired" not in jobs.evaluate_cache(heads["pia"], c, ks=(3, 1), paired=False)

@@ -209,7 +209,7 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: TRNetConfig, tcf
     def on_epoch_end(epoch: int, m: nn.Module) -> dict:
         if not val_indices:
             return {}
-        r = evaluate_cache(m, cache, val_indices, batch_size=64)
+        r = evaluate_cache(m, cache, val_indices, batch_size=64, paired=False)
         return {"val_minFDE": r["refined"]["minFDE"], "val_first_stage_minFDE":
                 r["first_stage"]["minFDE"]}
 
@@ -272,29 +272,44 @@ def cache_metrics(heads: dict[str, nn.Module | None], cache: ProposalCache,
     return out
 
 
-def evaluate_cache(head: nn.Module | None, cache: ProposalCache,
-                   indices: Sequence[int] | None = None, convention: str = "argoverse",
-                   ks: Sequence[int] = (6, 1), batch_size: int = 64) -> dict:
-    """First stage vs refined metrics on the target agents of cached scenes."""
-    heads = {"first": None} if head is None else {"first": None, "refined": head}
-    ms = cache_metrics(heads, cache, indices, convention, ks, batch_size)
-    if head is None:
-        return summarise(ms["first"], ms["first"], ks, convention)
-    return _with_paired(summarise(ms["first"], ms["refined"], ks, convention), ms, ks)
-
-
-def _with_paired(result: dict, ms: dict[str, dict[int, ForecastMetrics]],
-                 ks: Sequence[int]) -> dict:
-    """Add ``result["paired"]``: the paired bootstrap of refined against first stage, for
-    minFDE and MR at the main ``k`` (nothing when there are no samples)."""
-    if result["num_samples"]:
-        result["paired"] = paired_comparison(ms, [("first", "refined")], k=ks[0])[
-            "refined vs first"]
-    return result
-
-
+# the comparisons of the ablation tables: (A, B) reads "B vs A"
 ABLATION_PAIRS = (("first", "pia"), ("first", "tqsa"), ("first", "both"), ("pia", "tqsa"),
                   ("tqsa", "both"))
+
+
+def evaluate_cache(head: nn.Module | None, cache: ProposalCache,
+                   indices: Sequence[int] | None = None, convention: str = "argoverse",
+                   ks: Sequence[int] = (6, 1), batch_size: int = 64, paired: bool = True) -> dict:
+    """First stage vs refined metrics on the target agents of cached scenes; with ``paired``
+    (and a head), ``result["paired"]``: the paired bootstrap of refined against first stage."""
+    if head is None:
+        ms = cache_metrics({"first": None}, cache, indices, convention, ks, batch_size)
+        return summarise(ms["first"], ms["first"], ks, convention)
+    return evaluate_heads({"refined": head}, cache, indices, convention, ks, batch_size,
+                          pairs=(), paired=paired)[0]["refined"]
+
+
+def evaluate_heads(heads: dict[str, nn.Module], cache: ProposalCache,
+                   indices: Sequence[int] | None = None, convention: str = "argoverse",
+                   ks: Sequence[int] = (6, 1), batch_size: int = 64,
+                   pairs: Sequence[tuple[str, str]] | None = None, paired: bool = True
+                   ) -> tuple[dict[str, dict], dict]:
+    """:func:`evaluate_cache` for several heads in one pass over the cache.
+
+    Returns ``({name: result}, comparisons)``: each result as :func:`evaluate_cache` gives it
+    (with ``"paired"``: that head against the first stage), and the paired bootstraps of
+    ``pairs`` (default :data:`ABLATION_PAIRS`; names: the heads' and ``"first"``)."""
+    pairs = ABLATION_PAIRS if pairs is None else tuple(pairs)
+    ms = cache_metrics({"first": None, **heads}, cache, indices, convention, ks, batch_size)
+    vs_first = [("first", name) for name in heads if ("first", name) not in pairs]
+    both = paired_comparison(ms, (*pairs, *vs_first), k=ks[0]) if paired else {}
+    results = {}
+    for name in heads:
+        results[name] = summarise(ms["first"], ms[name], ks, convention)
+        if f"{name} vs first" in both:
+            results[name]["paired"] = both[f"{name} vs first"]
+    return results, {f"{b} vs {a}": both[f"{b} vs {a}"] for a, b in pairs
+                     if f"{b} vs {a}" in both}
 
 
 def paired_comparison(ms: dict[str, dict[int, ForecastMetrics]],
@@ -303,12 +318,13 @@ def paired_comparison(ms: dict[str, dict[int, ForecastMetrics]],
                       seed: int = 0) -> dict:
     """Paired bootstraps (:func:`trnet.metrics.paired_bootstrap`) between the heads of
     :func:`cache_metrics`: ``{"B vs A": {metric: {"change", "ci", "p_no_gain", ...}}}`` for each
-    ``(A, B)`` in ``pairs`` whose two names are both present (negative change: B is better)."""
+    ``(A, B)`` in ``pairs`` whose two names are both present, with samples (negative change: B
+    is better)."""
     from trnet.metrics import paired_bootstrap
 
     out = {}
     for a, b in pairs:
-        if a in ms and b in ms:
+        if a in ms and b in ms and ms[a][k].num_samples:
             sa, sb = ms[a][k].samples(), ms[b][k].samples()
             out[f"{b} vs {a}"] = {m: paired_bootstrap(sa[m], sb[m], resamples, seed=seed)
                                   for m in metrics}
@@ -350,7 +366,11 @@ def evaluate_two_stage(first: FirstStage, head: TRNet, scenes: Sequence[Scene],
         r = head(p, scene)
         _update(fm, p.trajectories, p.scores, fut, fmask, p.target_mask)
         _update(rm, r.trajectories, r.scores, fut, fmask, p.target_mask)
-    return _with_paired(summarise(fm, rm, ks, convention), {"first": fm, "refined": rm}, ks)
+    result = summarise(fm, rm, ks, convention)
+    paired = paired_comparison({"first": fm, "refined": rm}, [("first", "refined")], k=ks[0])
+    if paired:
+        result["paired"] = paired["refined vs first"]
+    return result
 
 
 def format_table(result: dict) -> str:

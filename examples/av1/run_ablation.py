@@ -76,7 +76,7 @@ def main() -> None:
         results_path.write_text(json.dumps(results, indent=2))
         if map_kind != "navmap" and "navmap" in args.maps:
             continue  # heads only on the map-aware first stage (TQSA needs the map)
-        heads = {"first": None}
+        heads = {}
         for name in args.variants.split(","):
             out = run / f"head_{name}"
             if not (out / "trnet" / "trnet.safetensors").is_file():
@@ -84,14 +84,13 @@ def main() -> None:
                 jobs.train_head(cache, out, hcfg,
                                 TrainConfig(epochs=args.head_epochs, batch_size=args.batch_size),
                                 indices=train_idx)
-            heads[name] = head = TRNet.from_pretrained(out / "trnet")
-            results[key][name] = jobs.evaluate_cache(head, cache, held_idx)
-            results_path.write_text(json.dumps(results, indent=2))
-            print(name, json.dumps(results[key][name]["refined"]))
-        # paired bootstraps over the held-out targets: is a difference resolved?
-        results[key]["paired"] = jobs.paired_comparison(jobs.cache_metrics(heads, cache,
-                                                                           held_idx))
+            heads[name] = TRNet.from_pretrained(out / "trnet")
+        # one pass; paired bootstraps over the held-out targets: is a gap resolved?
+        per_head, results[key]["paired"] = jobs.evaluate_heads(heads, cache, held_idx)
+        results[key].update(per_head)
         results_path.write_text(json.dumps(results, indent=2))
+        for name in heads:
+            print(name, json.dumps(results[key][name]["refined"]))
         print(jobs.format_paired(results[key]["paired"]))
     print(f"wrote {results_path}")
 

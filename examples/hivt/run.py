@@ -134,7 +134,7 @@ def main() -> None:
                          "hivt_epochs": None if args.first_stage else args.epochs}
     results_path.write_text(json.dumps(results, indent=2))
     print("first stage", json.dumps(results["first_stage"]))
-    heads = {"first": None}
+    heads = {}
     for name in filter(None, args.variants.split(",")):
         out = work / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
@@ -142,13 +142,13 @@ def main() -> None:
                             TrainConfig(epochs=args.head_epochs, batch_size=args.head_batch_size),
                             indices=tr)
         heads[name] = TRNet.from_pretrained(out / "trnet")
-        results[name] = jobs.evaluate_cache(heads[name], cache, ho)
+    if heads:  # one pass; paired bootstraps over the held-out targets: is a gap resolved?
+        per_head, results["paired"] = jobs.evaluate_heads(heads, cache, ho)
+        results.update(per_head)
         results_path.write_text(json.dumps(results, indent=2))
-        print(name)
-        print(jobs.format_table(results[name]))
-    if len(heads) > 1:  # paired bootstraps over the held-out targets: is a difference resolved?
-        results["paired"] = jobs.paired_comparison(jobs.cache_metrics(heads, cache, ho))
-        results_path.write_text(json.dumps(results, indent=2))
+        for name in heads:
+            print(name)
+            print(jobs.format_table(results[name]))
         print(jobs.format_paired(results["paired"]))
     if args.publish:
         dest = HERE / "weights"
