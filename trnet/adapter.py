@@ -38,6 +38,7 @@ AdapterOutput = tuple[Proposals, SceneContext]
 # Bundled adapters, imported lazily so that `import trnet` stays light.
 BUNDLED_ADAPTERS = (
     ("trnet.baseline", "BaselineAdapter"),
+    ("trnet.constant_velocity", "ConstantVelocityAdapter"),
     ("trnet.adapters.hivt", "HiVTAdapter"),
     ("trnet.adapters.pgp", "PGPAdapter"),
 )

@@ -73,7 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("cache", help="run a frozen first stage once and cache its proposals")
     p.add_argument("--adapter", default="baseline")
-    p.add_argument("--weights", required=True)
+    p.add_argument("--weights", default=None,
+                   help="a weights folder (weights.json, first_stage/); not for --adapter cv")
     p.add_argument("--out", required=True)
     p.add_argument("--batch-size", type=int, default=32)
     _add_data_args(p)
@@ -83,7 +84,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adapter", default=None)
     p.add_argument("--weights", default=None)
     p.add_argument("--cache", default=None)
-    p.add_argument("--head", default=None, help="with --cache: a folder from save_pretrained")
+    p.add_argument("--head", default=None,
+                   help="a folder from save_pretrained: the head to evaluate on --cache, or on "
+                        "--adapter cv (default with --weights: DIR/trnet)")
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--convention", default="argoverse", choices=("argoverse", "nuscenes"))
     p.add_argument("--k", type=int, action="append", default=None,
@@ -194,6 +197,13 @@ def cmd_train(args: argparse.Namespace) -> int:
 def _first_stage(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     from trnet import jobs
 
+    if args.adapter == "cv" and not args.weights:  # the constant-velocity floor has no weights
+        past, future = args.past or 20, args.future or 30
+        return ({"adapter": "cv", "past": past, "future": future},
+                jobs.cv_first_stage(None, past=past, future=future))
+    if not args.weights:
+        raise ValueError(f"--adapter {args.adapter or 'baseline'}: --weights DIR is required "
+                         "(only --adapter cv needs none)")
     info = jobs.read_weights_info(args.weights)
     adapter = args.adapter or info.get("adapter", "baseline")
     if info.get("adapter") and adapter != info["adapter"]:
@@ -223,15 +233,23 @@ def cmd_eval(args: argparse.Namespace) -> int:
     if args.cache:
         from trnet.cache import ProposalCache
 
+        if not args.head:
+            raise ValueError("trnet eval --cache: --head DIR is required (a folder written by "
+                             "save_pretrained); without a head there is nothing to compare")
         cache = ProposalCache(args.cache)
-        head = TRNet.from_pretrained(args.head) if args.head else None
+        head = TRNet.from_pretrained(args.head)
         result = jobs.evaluate_cache(head, cache, convention=args.convention, ks=ks)
     else:
-        if not (args.weights and args.data):
-            raise ValueError("trnet eval: expected --weights DIR --data SPEC, or --cache CACHE "
-                             "--head DIR")
+        if not args.data or not (args.weights or args.adapter == "cv"):
+            raise ValueError("trnet eval: expected --weights DIR --data SPEC, --adapter cv "
+                             "--data SPEC [--head DIR], or --cache CACHE --head DIR")
         info, first = _first_stage(args)
-        head = TRNet.from_pretrained(Path(args.weights) / "trnet")
+        if args.head:
+            head = TRNet.from_pretrained(args.head)
+        elif args.weights:
+            head = TRNet.from_pretrained(Path(args.weights) / "trnet")
+        else:
+            head = None  # --adapter cv alone: the floor's own table
         scenes = load_split(args, info.get("past", 20), info.get("future", 30))
         result = jobs.evaluate_two_stage(first, head, scenes, convention=args.convention, ks=ks,
                                          batch_size=args.batch_size)

@@ -53,8 +53,21 @@ def baseline_first_stage(directory: str | Path | None = None, predictor: nn.Modu
                       lambda scenes: collate(scenes, c.past, c.horizon, max_agents=max_agents))
 
 
+def cv_first_stage(directory: str | Path | None = None, past: int = 20, future: int = 30,
+                   max_agents: int = 64) -> FirstStage:
+    """The constant-velocity floor (:mod:`trnet.constant_velocity`): no weights, so
+    ``directory`` is ignored."""
+    from trnet.constant_velocity import (ConstantVelocity, ConstantVelocityAdapter,
+                                         ConstantVelocityConfig)
+
+    cv = ConstantVelocity(ConstantVelocityConfig(past=past, horizon=future))
+    return FirstStage(cv, ConstantVelocityAdapter(),
+                      lambda scenes: collate(scenes, past, future, max_agents=max_agents))
+
+
 FIRST_STAGES = {
     "baseline": ("trnet.jobs", "baseline_first_stage"),
+    "cv": ("trnet.jobs", "cv_first_stage"),
     "hivt": ("trnet.adapters.hivt", "load_first_stage"),
     "pgp": ("trnet.adapters.pgp", "load_first_stage"),
 }
@@ -235,8 +248,9 @@ def new_metrics(convention: str, ks: Sequence[int]) -> dict[int, ForecastMetrics
     return {k: ForecastMetrics(k=k, convention=convention) for k in ks}
 
 
-def summarise(first: dict[int, ForecastMetrics], refined: dict[int, ForecastMetrics],
+def summarise(first: dict[int, ForecastMetrics], refined: dict[int, ForecastMetrics] | None,
               ks: Sequence[int], convention: str) -> dict:
+    """The result dict of the evaluators; ``refined=None``: the first stage alone."""
     def side(ms: dict[int, ForecastMetrics]) -> dict:
         main = ms[ks[0]].compute()
         out = {k: main[k] for k in ("minADE", "minFDE", "MR", "brier_minFDE")}
@@ -248,7 +262,7 @@ def summarise(first: dict[int, ForecastMetrics], refined: dict[int, ForecastMetr
     n = first[ks[0]].compute()
     return {"num_samples": int(n["num_samples"]), "num_skipped": int(n.get("num_skipped", 0)),
             "k": ks[0], "convention": convention, "first_stage": side(first),
-            "refined": side(refined)}
+            "refined": side(refined) if refined is not None else None}
 
 
 @torch.no_grad()
@@ -349,23 +363,28 @@ def _update(ms: dict[int, ForecastMetrics], traj, scores, future, fmask, tmask) 
 
 
 @torch.no_grad()
-def evaluate_two_stage(first: FirstStage, head: TRNet, scenes: Sequence[Scene],
+def evaluate_two_stage(first: FirstStage, head: TRNet | None, scenes: Sequence[Scene],
                        convention: str = "argoverse", ks: Sequence[int] = (6, 1),
                        batch_size: int = 32, progress: bool = True) -> dict:
-    """Run both stages on ``scenes`` (no cache) and compare them."""
+    """Run both stages on ``scenes`` (no cache) and compare them; ``head=None`` evaluates the
+    first stage alone (``"refined": None``)."""
     from trnet.progress import progress_bar
 
     fm, rm = new_metrics(convention, ks), new_metrics(convention, ks)
     first.predictor.eval()
-    head.eval()
+    if head is not None:
+        head.eval()
     batches = scene_batches(scenes, first.make_batch, batch_size)
     total = math.ceil(len(scenes) / batch_size)
     for batch in progress_bar(batches, desc="evaluating", total=total, disable=not progress):
         p, scene = first.adapter(first.predictor, batch)
         fut, fmask = first.adapter.targets(batch)
-        r = head(p, scene)
         _update(fm, p.trajectories, p.scores, fut, fmask, p.target_mask)
-        _update(rm, r.trajectories, r.scores, fut, fmask, p.target_mask)
+        if head is not None:
+            r = head(p, scene)
+            _update(rm, r.trajectories, r.scores, fut, fmask, p.target_mask)
+    if head is None:
+        return summarise(fm, None, ks, convention)
     result = summarise(fm, rm, ks, convention)
     paired = paired_comparison({"first": fm, "refined": rm}, [("first", "refined")], k=ks[0])
     if paired:
@@ -376,8 +395,15 @@ def evaluate_two_stage(first: FirstStage, head: TRNet, scenes: Sequence[Scene],
 def format_table(result: dict) -> str:
     """A before/after table of a result dict from the evaluators."""
     ks = [result["k"]] + [int(k[2:]) for k in result["first_stage"] if k.startswith("k=")]
-    lines = [f"{result['num_samples']} samples, {result['convention']} convention",
-             f"{'metric':<16}{'first stage':>12}{'refined':>12}{'change':>10}"]
+    lines = [f"{result['num_samples']} samples, {result['convention']} convention"]
+    if result.get("refined") is None:  # the first stage alone
+        lines.append(f"{'metric':<16}{'first stage':>12}")
+        for k in ks:
+            f = result["first_stage"] if k == result["k"] else result["first_stage"][f"k={k}"]
+            lines += [f"{name + str(k):<16}{f[name]:>12.4f}"
+                      for name in ("minADE", "minFDE", "MR", "brier_minFDE")]
+        return "\n".join(lines)
+    lines.append(f"{'metric':<16}{'first stage':>12}{'refined':>12}{'change':>10}")
     for k in ks:
         f = result["first_stage"] if k == result["k"] else result["first_stage"][f"k={k}"]
         r = result["refined"] if k == result["k"] else result["refined"][f"k={k}"]
