@@ -31,3 +31,13 @@ def rigid(x, angle, shift):
     c, s = math.cos(angle), math.sin(angle)
     R = torch.tensor([[c, -s], [s, c]], dtype=x.dtype)
     return x @ R.T + shift.to(x.dtype)
+
+
+def perturb(model, seed=0, scale=0.05):
+    """Stand in for training: add noise to every parameter (a fresh ``identity_init`` head is
+    exactly the identity, so property tests that need a head that moves things use this)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn(p.shape, generator=g, dtype=p.dtype) * scale)
+    return model

@@ -4,17 +4,20 @@ import math
 
 import pytest
 import torch
-from helpers import random_inputs, rigid
+from helpers import perturb, random_inputs, rigid
 
 from trnet import Proposals, SceneContext, TRNet, TRNetConfig
 from trnet.metrics import evaluate
 
 
-def make_model(p, seed=0, **kw):
+def make_model(p, seed=0, fresh=False, **kw):
+    """A small head; unless ``fresh``, its weights are perturbed as if trained (a fresh
+    ``identity_init`` head returns its input)."""
     torch.manual_seed(seed)
     cfg = TRNetConfig(feature_dim=p.feature_dim, num_modes=p.num_modes, horizon=p.horizon,
                       d_model=32, num_heads=4, tube_radius=8.0, group_distance=6.0, **kw)
-    return TRNet(cfg).double().eval()
+    model = TRNet(cfg).double().eval()
+    return model if fresh else perturb(model, seed)
 
 
 def transform(p: Proposals, s: SceneContext, angle, shift):
@@ -205,7 +208,7 @@ def test_max_tube_points_keeps_the_nearest_points_of_each_tube():
     b, n = p.target_mask.nonzero(as_tuple=True)
     o, rot = p.origins[b, n], rotation(p.headings[b, n])
     own = p.trajectories[b, n]
-    _, _, edge_pair, query, offset = m._tube_edges(own, to_local(own, o, rot), o, rot, b, s)
+    _, _, edge_pair, query, offset = m.stages[0]._tube_edges(own, o, rot, b, s)
     inside = tube_mask_reference(p.trajectories, s.points, m.config.tube_radius)[0]  # [N,M,L]
     d = (s.points[0][None, None, :, None] - p.trajectories[0][:, :, None]).norm(dim=-1).amin(-1)
     counts = torch.bincount(query, minlength=2 * 3)

@@ -167,3 +167,32 @@ def test_evaluate_heads_is_evaluate_cache_per_head_in_one_pass(tmp_path):
     assert set(comparisons) == {"pia vs first", "both vs first"}
     assert same(comparisons["both vs first"], per_head["both"]["paired"])
     assert "paired" not in jobs.evaluate_cache(heads["pia"], c, ks=(3, 1), paired=False)
+
+
+def test_train_head_keeps_its_best_epoch_and_never_ships_worse_than_the_identity(tmp_path):
+    make_cache(tmp_path / "cache", scenes=40)
+    c = ProposalCache(tmp_path / "cache")
+    hcfg = jobs.head_config_for(c, d_model=16, num_heads=2, dropout=0.0)
+    # a sane run learns the +0.3 m shift: a later epoch beats the identity on validation
+    good = jobs.train_head(c, tmp_path / "good", hcfg,
+                           TrainConfig(epochs=4, batch_size=4, lr=3e-3, seed=0), progress=False)
+    sel = json.loads((tmp_path / "good" / "trnet" / "selection.json").read_text())
+    assert [r["epoch"] for r in sel["curve"]] == [0, 1, 2, 3, 4] and sel["val_scenes"] == 4
+    assert sel["curve"][0]["val_minFDE"] == pytest.approx(sel["curve"][0]["val_first_stage_minFDE"])
+    best = min(sel["curve"], key=lambda r: r["val_minFDE"])
+    assert sel["kept_epoch"] == best["epoch"] > 0
+    assert best["val_minFDE"] < sel["curve"][0]["val_minFDE"]
+    # the shipped head is the kept epoch's
+    _, val = jobs.carve_validation(range(len(c)))
+    again = jobs.evaluate_cache(good, c, val, ks=(3,), paired=False)["refined"]["minFDE"]
+    assert again == pytest.approx(best["val_minFDE"], rel=1e-6)
+    # a run that only hurts (a huge learning rate) ships the identity
+    bad = jobs.train_head(c, tmp_path / "bad", hcfg,
+                          TrainConfig(epochs=2, batch_size=4, lr=50.0, seed=0), progress=False)
+    sel = json.loads((tmp_path / "bad" / "trnet" / "selection.json").read_text())
+    assert sel["kept_epoch"] == 0
+    b = next(c.batches(8, val))
+    with torch.no_grad():
+        r = bad.eval()(b.proposals, b.scene)
+    assert torch.allclose(r.trajectories, b.proposals.trajectories, atol=1e-5)
+    assert torch.allclose(r.scores, b.proposals.scores, atol=1e-6)

@@ -105,7 +105,7 @@ def save_head(model: nn.Module, directory: str | Path) -> Path:
 
 def load_head(directory: str | Path, map_location: str = "cpu"):  # type: ignore[no-untyped-def]
     from trnet.config import TRNetConfig
-    from trnet.model import TRNet
+    from trnet.model import TRNet, upgrade_state_dict
 
     directory = Path(directory)
     if not directory.is_dir():
@@ -113,7 +113,7 @@ def load_head(directory: str | Path, map_location: str = "cpu"):  # type: ignore
                                 f"{WEIGHTS_NAME}")
     cfg = TRNetConfig.load(directory / CONFIG_NAME)
     weights = directory / WEIGHTS_NAME
-    state = load_tensors(weights, device=map_location)
+    state = upgrade_state_dict(load_tensors(weights, device=map_location))
     model = TRNet(cfg)
     load_strict(model, state, str(weights))
     return model.to(map_location)

@@ -12,6 +12,31 @@ from typing import Any
 from trnet.point_types import NUM_POINT_TYPES
 
 
+SCORE_HEADS = ("concat", "per_mode")
+# Fields added after heads were first shipped: a saved config without them is read with the
+# behaviour it was trained with.
+LEGACY_DEFAULTS: dict[str, Any] = {"identity_init": False, "score_head": "concat",
+                                   "num_stages": 1, "stage_loss_weights": None}
+
+
+def _non_negative(name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+        raise ValueError(f"{name}: expected a finite number >= 0, got {v!r}")
+    return float(v)
+
+
+def _per_stage(name: str, v: Any, stages: int, scalar: bool = True) -> Any:
+    """A number (when ``scalar``), or a list of one number >= 0 per stage."""
+    if isinstance(v, (list, tuple)):
+        if len(v) != stages:
+            raise ValueError(f"TRNetConfig.{name}: expected one value per stage (num_stages="
+                             f"{stages}), got {len(v)}: {list(v)!r}")
+        return [_non_negative(f"TRNetConfig.{name}[{i}]", x) for i, x in enumerate(v)]
+    if not scalar:
+        raise ValueError(f"TRNetConfig.{name}: expected a list of {stages} numbers, got {v!r}")
+    return _non_negative(f"TRNetConfig.{name}", v)
+
+
 @dataclass
 class TRNetConfig:
     """Configuration of a TRNet head.
@@ -52,6 +77,21 @@ class TRNetConfig:
         neighbour_samples: how many waypoints of a neighbour's proposal (evenly spaced, ending at
             the last) ``relative_neighbours`` encodes.
         min_scale: lower bound added to the Laplace scale.
+
+    Never worse, order-free, cascaded (issue 12):
+        identity_init: a fresh head returns exactly its input: the last regression layer starts
+            at zero (with ``predict_residual``), and the refined logits are
+            ``log(input scores) + a correction`` whose last layer starts at zero. Default True.
+            ``False`` is the paper's fresh softmax over the modes (and today's earlier heads).
+        score_head: ``"concat"``, the paper's classifier over the concatenation of all ``M``
+            joint mode features (it sees which slot is which), or ``"per_mode"``: each mode is
+            scored from its own joint feature plus the mean and max over all ``M``, so permuting
+            the input modes permutes the output the same way.
+        num_stages: refinement passes (Cascade R-CNN's cascade). Stage ``k`` pools its tubes and
+            groups around stage ``k-1``'s refined trajectories (detached) and refines those; each
+            stage has its own weights and loss term.
+        tube_radius: one value, or one per stage (so later stages can narrow the tube).
+        stage_loss_weights: the weight of each stage's loss term (default 1 each).
     """
 
     feature_dim: int
@@ -60,7 +100,7 @@ class TRNetConfig:
     d_model: int = 128
     num_heads: int = 8
     dropout: float = 0.1
-    tube_radius: float = 20.0
+    tube_radius: float | list[float] = 20.0
     group_distance: float = 10.0
     group_min_score: float = 0.1
     num_point_types: int = NUM_POINT_TYPES
@@ -73,10 +113,14 @@ class TRNetConfig:
     neighbour_samples: int = 6
     max_tube_points: int | None = None
     min_scale: float = 1e-3
+    identity_init: bool = True
+    score_head: str = "concat"
+    num_stages: int = 1
+    stage_loss_weights: list[float] | None = None
 
     def __post_init__(self) -> None:
         for name in ("feature_dim", "num_modes", "horizon", "d_model", "num_heads",
-                     "num_point_types", "neighbour_samples"):
+                     "num_point_types", "neighbour_samples", "num_stages"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TRNetConfig.{name}: expected a positive int, got {v!r}")
@@ -88,12 +132,15 @@ class TRNetConfig:
         if self.d_model % self.num_heads:
             raise ValueError(f"TRNetConfig.d_model: expected a multiple of num_heads="
                              f"{self.num_heads}, got {self.d_model}")
-        for name in ("tube_radius", "group_distance", "group_min_score", "min_scale"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) \
-                    or v < 0:
-                raise ValueError(f"TRNetConfig.{name}: expected a finite number >= 0, got {v!r}")
-            setattr(self, name, float(v))
+        for name in ("group_distance", "group_min_score", "min_scale"):
+            setattr(self, name, _non_negative(f"TRNetConfig.{name}", getattr(self, name)))
+        self.tube_radius = _per_stage("tube_radius", self.tube_radius, self.num_stages)
+        if self.stage_loss_weights is not None:
+            self.stage_loss_weights = _per_stage("stage_loss_weights", self.stage_loss_weights,
+                                                 self.num_stages, scalar=False)
+        if self.score_head not in SCORE_HEADS:
+            raise ValueError(f"TRNetConfig.score_head: expected one of {SCORE_HEADS}, got "
+                             f"{self.score_head!r}")
         if not 0 <= self.dropout < 1:
             raise ValueError(f"TRNetConfig.dropout: expected a value in [0, 1), got "
                              f"{self.dropout!r}")
@@ -101,10 +148,23 @@ class TRNetConfig:
             raise ValueError(f"TRNetConfig.group_min_score: expected a probability below 1, got "
                              f"{self.group_min_score!r}")
         for name in ("use_tqsa", "use_pia", "predict_residual", "encode_proposal",
-                     "relative_neighbours", "tube_edge_features"):
+                     "relative_neighbours", "tube_edge_features", "identity_init"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"TRNetConfig.{name}: expected a bool, got "
                                  f"{getattr(self, name)!r}")
+        if self.identity_init and not self.predict_residual:
+            raise ValueError("TRNetConfig.identity_init: needs predict_residual=True (a fresh "
+                             "head can only return the proposals by adding a zero correction); "
+                             "set identity_init=False for an absolute regression head")
+
+    # --- per stage ---------------------------------------------------------------------------
+    def stage_tube_radius(self, stage: int) -> float:
+        r = self.tube_radius
+        return float(r[stage]) if isinstance(r, list) else float(r)
+
+    def stage_loss_weight(self, stage: int) -> float:
+        w = self.stage_loss_weights
+        return 1.0 if w is None else float(w[stage])
 
     # --- JSON --------------------------------------------------------------------------------
     def to_dict(self) -> dict[str, Any]:
@@ -124,7 +184,8 @@ class TRNetConfig:
                    if f.default is dataclasses.MISSING and f.name not in d]
         if missing:
             raise ValueError(f"{source}: missing required TRNetConfig fields {missing}")
-        return cls(**d)
+        # A config written before a field existed meant that field's earlier behaviour.
+        return cls(**{**LEGACY_DEFAULTS, **d})
 
     @classmethod
     def load(cls, path: str | Path) -> TRNetConfig:

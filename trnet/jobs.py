@@ -201,16 +201,43 @@ def head_config_for(cache: ProposalCache, **overrides: Any) -> TRNetConfig:
                        horizon=i["horizon"], **overrides)
 
 
+VAL_EVERY = 10  # train_head's default validation split: every 10th training scene
+
+
+def carve_validation(indices: Sequence[int], every: int = VAL_EVERY) -> tuple[list[int], list[int]]:
+    """``(fit, validation)``: every ``every``-th of ``indices`` (offset ``every - 1``, in the
+    given order) is validation."""
+    idx = list(indices)
+    val = idx[every - 1::every]
+    chosen = set(val)
+    return [i for i in idx if i not in chosen], val
+
+
 def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: TRNetConfig, tcfg: TrainConfig,
                indices: Sequence[int] | None = None, progress: bool = True,
                resume: bool = True, val_indices: Sequence[int] | None = None,
-               stop_after_epochs: int | None = None) -> TRNet:
-    """Train a TRNet head on cached proposals (the first stage never runs); the head goes to
-    ``out_dir/trnet``."""
+               stop_after_epochs: int | None = None, convention: str = "argoverse",
+               k: int | None = None) -> TRNet:
+    """Train a TRNet head on cached proposals (the first stage never runs) and keep its best
+    epoch on validation; the head goes to ``out_dir/trnet``.
+
+    Validation: ``val_indices``, or by default every 10th of ``indices``
+    (:func:`carve_validation`), which are then not fitted; ``val_indices=[]`` keeps the last
+    epoch. The fresh head (epoch 0: the identity with ``identity_init``) and every epoch are
+    scored by validation minFDE at the headline ``k`` (default ``min(6, M)``) in ``convention``;
+    the best is kept, so the head is never worse than the identity on validation.
+    ``out_dir/trnet/selection.json`` records the kept epoch and the validation curve.
+    """
     torch.manual_seed(tcfg.seed)
     head = TRNet(hcfg)
     idx = list(range(len(cache))) if indices is None else list(indices)
+    if val_indices is None:
+        idx, val = carve_validation(idx)
+    else:
+        val = list(val_indices)
+    k = k or min(6, hcfg.num_modes)
     out = Path(out_dir)
+    best_dir, curve_path = out / "trnet_train" / "best", out / "trnet_train" / "selection.json"
 
     def batches(epoch: int, rank: int, world: int) -> Iterator[CachedBatch]:
         order = [idx[i] for i in epoch_indices(len(idx), epoch, tcfg.seed, rank, world)]
@@ -219,18 +246,43 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: TRNetConfig, tcf
     def loss(m: nn.Module, b: CachedBatch) -> dict:
         return _unwrap(m).loss(m(b.proposals, b.scene), b.future, b.future_mask)
 
+    def validate(m: nn.Module) -> dict:
+        r = evaluate_cache(m, cache, val, convention=convention, ks=(k,), batch_size=64,
+                           paired=False)
+        return {"val_minFDE": r["refined"]["minFDE"], "val_MR": r["refined"]["MR"],
+                "val_first_stage_minFDE": r["first_stage"]["minFDE"],
+                "val_first_stage_MR": r["first_stage"]["MR"]}
+
+    selection = json.loads(curve_path.read_text()) if resume and curve_path.is_file() else None
+    if val and selection is None:  # epoch 0: the fresh head
+        head.eval()
+        selection = {"k": k, "convention": convention, "val_scenes": len(val),
+                     "curve": [{"epoch": 0, **validate(head)}], "kept_epoch": 0}
+        head.save_pretrained(best_dir)
+        atomic_write_text(curve_path, json.dumps(selection, indent=2) + "\n")
+
     def on_epoch_end(epoch: int, m: nn.Module) -> dict:
-        if not val_indices:
+        if not val:
             return {}
-        r = evaluate_cache(m, cache, val_indices, batch_size=64, paired=False)
-        return {"val_minFDE": r["refined"]["minFDE"], "val_first_stage_minFDE":
-                r["first_stage"]["minFDE"]}
+        rec = {"epoch": epoch + 1, **validate(m)}
+        curve = selection["curve"]
+        best = min(curve, key=lambda r: r["val_minFDE"])
+        curve.append(rec)
+        if rec["val_minFDE"] < best["val_minFDE"]:
+            _unwrap(m).save_pretrained(best_dir)
+            selection["kept_epoch"] = epoch + 1
+        atomic_write_text(curve_path, json.dumps(selection, indent=2) + "\n")
+        return {k_: v for k_, v in rec.items() if k_ != "epoch"}
 
     steps = math.ceil(len(idx) / tcfg.batch_size)
     fit(head, loss, batches, steps, out / "trnet_train", tcfg, progress=progress, resume=resume,
         on_epoch_end=on_epoch_end, count=lambda b: b.proposals.batch_size,
         stop_after_epochs=stop_after_epochs)
+    if val:
+        head = TRNet.from_pretrained(best_dir)
     head.eval().save_pretrained(out / "trnet")
+    if val:
+        atomic_write_text(out / "trnet" / "selection.json", json.dumps(selection, indent=2) + "\n")
     return head
 
 

@@ -7,7 +7,10 @@ position, +x along its heading)::
     TQSA:  x attends to the map points in each proposal's tube     -> t [T,M,d]
     PIA:   x attends to neighbours' proposals grouped with it       -> p [T,M,d]
     head:  j = [t, p] -> per-mode Laplace (loc, scale) [T,M,F,2]x2, and logits over M from
-           the concatenation of all M joint features
+           the concatenation of all M joint features ("concat") or each mode's own with an
+           order-free summary ("per_mode"); with identity_init both are corrections that start
+           at zero, so a fresh head returns its input
+    cascade: num_stages such passes, each around the previous pass's output (detached)
 
 Non-target agents pass through unchanged (their proposals are copied into :class:`Refined`).
 Because every target works in its own frame and the masks depend only on distances, refinement is
@@ -16,6 +19,7 @@ equivariant to rotating and translating the whole scene.
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import torch
@@ -149,16 +153,39 @@ class ProposalInteractionAttention(nn.Module):
 
 
 # --------------------------------------------------------------------------------------------
-# TRNet
+# One refinement pass, and TRNet (a cascade of them)
 # --------------------------------------------------------------------------------------------
-class TRNet(nn.Module):
-    """The refinement head. ``forward(proposals, scene) -> Refined``; see the module docstring."""
+class ModeScorer(nn.Module):
+    """Mode logits ``[T,M]`` from the joint features ``[T,M,2d]``.
 
-    def __init__(self, config: TRNetConfig) -> None:
+    ``"concat"``: the paper's MLP over the concatenation of all ``M`` modes (slot-aware).
+    ``"per_mode"``: an MLP of each mode's feature with the mean and max over the modes, so the
+    logits permute with the modes."""
+
+    def __init__(self, kind: str, d_joint: int, num_modes: int, d_hidden: int) -> None:
         super().__init__()
-        if not isinstance(config, TRNetConfig):
-            raise TypeError(f"TRNet(config): expected a TRNetConfig, got {type(config).__name__}")
-        self.config = cfg = config
+        self.kind = kind
+        if kind == "concat":
+            self.net = mlp(d_joint * num_modes, d_hidden, num_modes)
+        else:
+            self.net = mlp(3 * d_joint, d_hidden, 1)
+
+    def forward(self, joint: Tensor) -> Tensor:
+        if self.kind == "concat":
+            return self.net(rearrange(joint, "t m d -> t (m d)"))
+        summary = torch.cat([joint.mean(1), joint.amax(1)], -1)  # [T,2d], order-free
+        x = torch.cat([joint, summary[:, None].expand(-1, joint.shape[1], -1)], -1)
+        return self.net(x).squeeze(-1)
+
+
+class RefinementStage(nn.Module):
+    """One pass: TQSA and PIA around the given trajectories, then the regression and
+    classification heads. ``forward`` returns, for the ``T`` targets, the refined locations
+    ``[T,M,F,2]`` in each target's frame, the scales ``[T,M,F,2]`` and the logits ``[T,M]``."""
+
+    def __init__(self, cfg: TRNetConfig, tube_radius: float) -> None:
+        super().__init__()
+        self.config, self.tube_radius = cfg, tube_radius
         d, M, F = cfg.d_model, cfg.num_modes, cfg.horizon
         self.feature_proj = nn.Sequential(nn.Linear(cfg.feature_dim, d), nn.LayerNorm(d))
         if cfg.encode_proposal:
@@ -169,7 +196,117 @@ class TRNet(nn.Module):
             self.key_proj = nn.Sequential(nn.Linear(cfg.feature_dim, d), nn.LayerNorm(d))
             self.pia = ProposalInteractionAttention(cfg)
         self.reg_head = mlp(2 * d, 2 * d, 4 * F)  # per mode: loc (2) + scale (2) per step
-        self.cls_head = mlp(2 * d * M, 2 * d, M)  # over the concatenation of all M modes
+        self.cls_head = ModeScorer(cfg.score_head, 2 * d, M, 2 * d)
+        if cfg.identity_init:  # a zero correction of locations and logits
+            for last in (self.reg_head[-1], self.cls_head.net[-1]):
+                nn.init.zeros_(last.weight)
+                nn.init.zeros_(last.bias)
+
+    def forward(self, traj: Tensor, scores: Tensor, feats: Tensor, headings: Tensor,
+                am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor, rot: Tensor,
+                scene: SceneContext) -> tuple[Tensor, Tensor, Tensor]:
+        """``traj [B,N,M,F,2]``, ``scores [B,N,M]``, ``feats [B,N,M,D]``, ``headings``/``am``
+        ``[B,N]`` (padding zeroed); the targets ``b_idx, n_idx [T]`` with their frames ``o [T,2]``,
+        ``rot [T,2,2]``."""
+        cfg = self.config
+        M = traj.shape[2]
+        own = traj[b_idx, n_idx]  # [T,M,F,2] scene frame
+        own_local = to_local(own, o, rot)  # [T,M,F,2]
+
+        x = self.feature_proj(feats[b_idx, n_idx])  # [T,M,d]
+        if cfg.encode_proposal:
+            x = x + self.proposal_embed(rearrange(own_local, "t m f c -> t m (f c)"))
+        xq = rearrange(x, "t m d -> (t m) d")
+
+        t_feat = xq
+        if cfg.use_tqsa:
+            t_feat = self.tqsa(xq, *self._tube_edges(own, o, rot, b_idx, scene))
+        p_feat = xq
+        if cfg.use_pia:
+            p_feat = self._pia(xq, traj, scores, feats, headings, am, b_idx, n_idx, o, rot)
+
+        joint = rearrange(torch.cat([t_feat, p_feat], -1), "(t m) d -> t m d", m=M)
+        reg = rearrange(self.reg_head(joint), "t m (f c) -> t m f c", c=4)
+        loc = reg[..., :2] + (own_local if cfg.predict_residual else 0.0)
+        scale = Fn.elu(reg[..., 2:], alpha=1.0) + 1.0 + cfg.min_scale
+        logits = self.cls_head(joint)  # [T,M]
+        if cfg.identity_init:  # residual scores: start from the input's
+            logits = logits + scores[b_idx, n_idx].clamp_min(1e-12).log()
+        return loc, scale, logits
+
+    def _tube_edges(self, own: Tensor, o: Tensor, rot: Tensor, b_idx: Tensor,
+                    scene: SceneContext):
+        """Edges (proposal -> map point in its tube) for the ``T`` targets.
+
+        Returns ``pair_pos [P,2]``/``pair_type [P]`` (each (target, point) pair used, in the
+        target's frame), ``edge_pair [E]``, ``edge_query [E]`` and ``edge_offset [E,3]`` (the
+        point minus its nearest waypoint of the querying proposal, in the target's frame, and
+        that distance). With ``max_tube_points`` each proposal keeps its nearest points only.
+        """
+        cfg = self.config
+        T, M, F, _ = own.shape
+        L = scene.num_points
+        radius = self.tube_radius
+        pts, pmask = scene.points[b_idx], scene.point_mask[b_idx]  # [T,L,2], [T,L]
+        inside = _tube_mask_grouped(own.detach(), pts, pmask, radius, 5)  # [T,M,L]
+        e_t, e_m, e_l = inside.nonzero(as_tuple=True)  # [E]
+        query = e_t * M + e_m
+        need_dist = cfg.tube_edge_features or cfg.max_tube_points is not None
+        if need_dist:
+            rel = pts[e_t, e_l][:, None] - own[e_t, e_m]  # [E,F,2] scene frame
+            dist = rel.norm(dim=-1)
+            dmin, nearest = dist.min(-1)
+            if cfg.max_tube_points is not None:
+                keep = _rank_within(query, dmin.detach(), T * M) < cfg.max_tube_points
+                e_t, e_m, e_l, query = e_t[keep], e_m[keep], e_l[keep], query[keep]
+                rel, dmin, nearest = rel[keep], dmin[keep], nearest[keep]
+        pair_key, edge_pair = torch.unique(e_t * L + e_l, return_inverse=True)
+        pair_t, pair_l = pair_key // max(L, 1), pair_key % max(L, 1)
+        pair_pos = to_local(pts[pair_t, pair_l], o[pair_t], rot[pair_t])
+        pair_type = scene.point_types[b_idx[pair_t], pair_l].long()
+        offset = None
+        if cfg.tube_edge_features:
+            ar = torch.arange(nearest.numel(), device=own.device)
+            near_local = torch.einsum("ei,eij->ej", rel[ar, nearest], rot[e_t])
+            offset = torch.cat([near_local, dmin[:, None]], -1) / max(radius, 1.0)
+        return pair_pos, pair_type, edge_pair, query, offset
+
+    def _pia(self, xq: Tensor, traj: Tensor, scores: Tensor, feats: Tensor, headings: Tensor,
+             am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor, rot: Tensor) -> Tensor:
+        """Edges (proposal -> grouped neighbour proposal), then PIA."""
+        cfg = self.config
+        B, N, M, F, _ = traj.shape
+        group = group_mask_targets(traj.detach(), scores.detach(), b_idx, n_idx,
+                                   cfg.group_distance, cfg.group_min_score, am)  # [T,M,N,M]
+        e_t, e_m, e_j, e_mp = group.nonzero(as_tuple=True)  # [E]
+        eb = b_idx[e_t]
+        key_feat = self.key_proj(feats[eb, e_j, e_mp])  # [E,d]
+        rel = None
+        if cfg.relative_neighbours:
+            S = cfg.neighbour_samples
+            steps = torch.linspace(F - 1, 0, S, device=traj.device).round().long().flip(0)
+            nb = traj[eb, e_j, e_mp][:, steps]  # [E,S,2]
+            nb_local = to_local(nb, o[e_t], rot[e_t]) / max(cfg.group_distance, 1.0)
+            dh = headings[eb, e_j] - headings[b_idx[e_t], n_idx[e_t]]
+            rel = torch.cat([rearrange(nb_local, "e s c -> e (s c)"), dh.cos()[:, None],
+                             dh.sin()[:, None]], -1)
+        return self.pia(xq, key_feat, e_t * M + e_m, rel)
+
+
+class TRNet(nn.Module):
+    """The refinement head. ``forward(proposals, scene) -> Refined``; see the module docstring.
+
+    ``num_stages`` :class:`RefinementStage` s run in turn (``self.stages``); stage ``k`` takes
+    stage ``k-1``'s refined trajectories and scores, detached, with the first stage's features.
+    """
+
+    def __init__(self, config: TRNetConfig) -> None:
+        super().__init__()
+        if not isinstance(config, TRNetConfig):
+            raise TypeError(f"TRNet(config): expected a TRNetConfig, got {type(config).__name__}")
+        self.config = cfg = config
+        self.stages = nn.ModuleList(RefinementStage(cfg, cfg.stage_tube_radius(k))
+                                    for k in range(cfg.num_stages))
 
     # --- public ------------------------------------------------------------------------------
     def forward(self, proposals: Proposals, scene: SceneContext | None = None) -> Refined:
@@ -192,52 +329,56 @@ class TRNet(nn.Module):
 
         b_idx, n_idx = proposals.target_mask.nonzero(as_tuple=True)  # [T]
         o, rot = origins[b_idx, n_idx], rotation(headings[b_idx, n_idx])  # [T,2], [T,2,2]
-        own = traj[b_idx, n_idx]  # [T,M,F,2] scene frame
-        own_local = to_local(own, o, rot)  # [T,M,F,2]
-
-        x = self.feature_proj(feats[b_idx, n_idx])  # [T,M,d]
-        if cfg.encode_proposal:
-            x = x + self.proposal_embed(rearrange(own_local, "t m f c -> t m (f c)"))
-        xq = rearrange(x, "t m d -> (t m) d")
-
-        t_feat = xq
-        if cfg.use_tqsa:
-            t_feat = self.tqsa(xq, *self._tube_edges(own, own_local, o, rot, b_idx, scene))
-        p_feat = xq
-        if cfg.use_pia:
-            p_feat = self._pia(xq, traj, scores, feats, headings, am, b_idx, n_idx, o, rot)
-
-        joint = rearrange(torch.cat([t_feat, p_feat], -1), "(t m) d -> t m d", m=M)
-        reg = rearrange(self.reg_head(joint), "t m (f c) -> t m f c", c=4)
-        loc = reg[..., :2] + (own_local if cfg.predict_residual else 0.0)
-        scale = Fn.elu(reg[..., 2:], alpha=1.0) + 1.0 + cfg.min_scale
-        logits_t = self.cls_head(rearrange(joint, "t m d -> t (m d)"))  # [T,M]
-
-        # Scatter the targets back into [B,N,...]; non-targets keep their proposals.
-        out_traj = traj.clone()
-        out_traj[b_idx, n_idx] = to_scene(loc, o, rot)
-        out_scale = torch.ones_like(traj)
-        out_scale[b_idx, n_idx] = scale
-        logits = scores.clamp_min(1e-12).log()
-        logits[b_idx, n_idx] = logits_t
-        out_scores = scores.clone()
-        out_scores[b_idx, n_idx] = logits_t.softmax(-1)
-        return Refined(out_traj, out_scale, logits, out_scores, proposals)
+        outputs: list[Refined] = []
+        for k, stage in enumerate(self.stages):
+            if k:  # the cascade: refine the previous stage's output, without its gradient
+                traj, scores = outputs[-1].trajectories.detach(), outputs[-1].scores.detach()
+            loc, scale, logits_t = stage(traj, scores, feats, headings, am, b_idx, n_idx, o, rot,
+                                         scene)
+            # Scatter the targets back into [B,N,...]; non-targets keep their proposals.
+            out_traj = traj.clone()
+            out_traj[b_idx, n_idx] = to_scene(loc, o, rot)
+            out_scale = torch.ones_like(traj)
+            out_scale[b_idx, n_idx] = scale
+            logits = scores.clamp_min(1e-12).log()
+            logits[b_idx, n_idx] = logits_t
+            out_scores = scores.clone()
+            out_scores[b_idx, n_idx] = logits_t.softmax(-1)
+            outputs.append(Refined(out_traj, out_scale, logits, out_scores, proposals))
+        return dataclasses.replace(outputs[-1], stages=tuple(outputs))
 
     def loss(self, refined: Refined, future: Tensor, future_mask: Tensor | None = None
              ) -> dict[str, Tensor]:
-        """Winner-takes-all Laplace NLL plus cross-entropy toward the winning mode.
+        """Winner-takes-all Laplace NLL plus cross-entropy toward the winning mode, summed over
+        the stages with ``stage_loss_weights``.
 
         Args:
             refined: this model's output.
             future: ``[B,N,F,2]`` ground truth in the scene frame.
             future_mask: ``[B,N,F]`` bool, valid steps (default all).
 
-        Returns ``{"total", "reg", "cls"}``. The winner ``m*`` minimises the ADE over valid steps;
-        ``reg`` is the NLL of ``m*`` (summed over x/y, averaged over valid steps, then over
-        targets), computed in each target's frame where the Laplace scales live. Only target
-        agents with at least one valid future step count.
+        Returns ``{"total", "reg", "cls"}`` (``reg`` and ``cls`` of the last stage; with several
+        stages also ``"stage{k}"``, each stage's unweighted ``reg + cls``). The winner ``m*``
+        minimises the ADE over valid steps; ``reg`` is the NLL of ``m*`` (summed over x/y,
+        averaged over valid steps, then over targets), computed in each target's frame where
+        the Laplace scales live. Only target agents with at least one valid future step count.
         """
+        stages = refined.stages or (refined,)
+        weights = ([self.config.stage_loss_weight(k) for k in range(len(stages))]
+                   if refined.stages else [1.0])
+        out: dict[str, Tensor] = {}
+        total = None
+        for k, (r, w) in enumerate(zip(stages, weights)):
+            part = self._stage_loss(r, future, future_mask)
+            total = part["total"] * w if total is None else total + part["total"] * w
+            if len(stages) > 1:
+                out[f"stage{k}"] = part["total"]
+            out["reg"], out["cls"] = part["reg"], part["cls"]
+        out["total"] = total  # type: ignore[assignment]
+        return out
+
+    def _stage_loss(self, refined: Refined, future: Tensor, future_mask: Tensor | None
+                    ) -> dict[str, Tensor]:
         p = refined.proposals
         B, N, M, F, _ = refined.trajectories.shape
         if future.shape != (B, N, F, 2):
@@ -302,62 +443,18 @@ class TRNet(nn.Module):
             if got != want:
                 raise ValueError(f"Proposals.{name}: expected {want} (from TRNetConfig), got {got}")
 
-    def _tube_edges(self, own: Tensor, own_local: Tensor, o: Tensor, rot: Tensor, b_idx: Tensor,
-                    scene: SceneContext):
-        """Edges (proposal -> map point in its tube) for the ``T`` targets.
 
-        Returns ``pair_pos [P,2]``/``pair_type [P]`` (each (target, point) pair used, in the
-        target's frame), ``edge_pair [E]``, ``edge_query [E]`` and ``edge_offset [E,3]`` (the
-        point minus its nearest waypoint of the querying proposal, in the target's frame, and
-        that distance). With ``max_tube_points`` each proposal keeps its nearest points only.
-        """
-        cfg = self.config
-        T, M, F, _ = own.shape
-        L = scene.num_points
-        pts, pmask = scene.points[b_idx], scene.point_mask[b_idx]  # [T,L,2], [T,L]
-        inside = _tube_mask_grouped(own.detach(), pts, pmask, cfg.tube_radius, 5)  # [T,M,L]
-        e_t, e_m, e_l = inside.nonzero(as_tuple=True)  # [E]
-        query = e_t * M + e_m
-        need_dist = cfg.tube_edge_features or cfg.max_tube_points is not None
-        if need_dist:
-            rel = pts[e_t, e_l][:, None] - own[e_t, e_m]  # [E,F,2] scene frame
-            dist = rel.norm(dim=-1)
-            dmin, nearest = dist.min(-1)
-            if cfg.max_tube_points is not None:
-                keep = _rank_within(query, dmin.detach(), T * M) < cfg.max_tube_points
-                e_t, e_m, e_l, query = e_t[keep], e_m[keep], e_l[keep], query[keep]
-                rel, dmin, nearest = rel[keep], dmin[keep], nearest[keep]
-        pair_key, edge_pair = torch.unique(e_t * L + e_l, return_inverse=True)
-        pair_t, pair_l = pair_key // max(L, 1), pair_key % max(L, 1)
-        pair_pos = to_local(pts[pair_t, pair_l], o[pair_t], rot[pair_t])
-        pair_type = scene.point_types[b_idx[pair_t], pair_l].long()
-        offset = None
-        if cfg.tube_edge_features:
-            ar = torch.arange(nearest.numel(), device=own.device)
-            near_local = torch.einsum("ei,eij->ej", rel[ar, nearest], rot[e_t])
-            offset = torch.cat([near_local, dmin[:, None]], -1) / max(cfg.tube_radius, 1.0)
-        return pair_pos, pair_type, edge_pair, query, offset
-
-    def _pia(self, xq: Tensor, traj: Tensor, scores: Tensor, feats: Tensor, headings: Tensor,
-             am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor, rot: Tensor) -> Tensor:
-        """Edges (proposal -> grouped neighbour proposal), then PIA."""
-        cfg = self.config
-        B, N, M, F, _ = traj.shape
-        group = group_mask_targets(traj.detach(), scores.detach(), b_idx, n_idx,
-                                   cfg.group_distance, cfg.group_min_score, am)  # [T,M,N,M]
-        e_t, e_m, e_j, e_mp = group.nonzero(as_tuple=True)  # [E]
-        eb = b_idx[e_t]
-        key_feat = self.key_proj(feats[eb, e_j, e_mp])  # [E,d]
-        rel = None
-        if cfg.relative_neighbours:
-            S = cfg.neighbour_samples
-            steps = torch.linspace(F - 1, 0, S, device=traj.device).round().long().flip(0)
-            nb = traj[eb, e_j, e_mp][:, steps]  # [E,S,2]
-            nb_local = to_local(nb, o[e_t], rot[e_t]) / max(cfg.group_distance, 1.0)
-            dh = headings[eb, e_j] - headings[b_idx[e_t], n_idx[e_t]]
-            rel = torch.cat([rearrange(nb_local, "e s c -> e (s c)"), dh.cos()[:, None],
-                             dh.sin()[:, None]], -1)
-        return self.pia(xq, key_feat, e_t * M + e_m, rel)
+def upgrade_state_dict(state: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Heads saved before the cascade kept the one stage's layers at the top level (and the
+    concat classifier as ``cls_head.<i>``): map them to ``stages.0.`` (``cls_head.net.<i>``)."""
+    if any(k.startswith("stages.") for k in state):
+        return state
+    out = {}
+    for k, v in state.items():
+        if k.startswith("cls_head.") and not k.startswith("cls_head.net."):
+            k = "cls_head.net." + k[len("cls_head."):]
+        out["stages.0." + k] = v
+    return out
 
 
 def _rank_within(group: Tensor, value: Tensor, num_groups: int) -> Tensor:

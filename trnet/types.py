@@ -295,6 +295,8 @@ class Refined:
         scores: ``[B,N,M]`` ``softmax(logits)``.
         proposals: the input :class:`Proposals` (for non-target agents the refined trajectories
             and scores are copies of the proposals').
+        stages: every refinement stage's own output, first to last (the last is this object's
+            own fields); ``None`` for a hand-built ``Refined``.
     """
 
     trajectories: Tensor
@@ -302,10 +304,15 @@ class Refined:
     logits: Tensor
     scores: Tensor
     proposals: Proposals
+    stages: tuple[Refined, ...] | None = field(default=None, compare=False, repr=False)
 
     def to(self, device: torch.device | str) -> Refined:
+        stages = None if self.stages is None else tuple(
+            Refined(s.trajectories.to(device), s.scales.to(device), s.logits.to(device),
+                    s.scores.to(device), s.proposals.to(device)) for s in self.stages)
         return Refined(self.trajectories.to(device), self.scales.to(device),
-                       self.logits.to(device), self.scores.to(device), self.proposals.to(device))
+                       self.logits.to(device), self.scores.to(device), self.proposals.to(device),
+                       stages)
 
 
 def _map_tensors(obj, fn):  # type: ignore[no-untyped-def]

@@ -1,0 +1,194 @@
+"""Issue 12: a fresh head is the identity, per-mode scores permute with the modes, and the
+cascade refines its own output stage by stage."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from helpers import perturb, random_inputs
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import trnet.model as model_mod
+from trnet import TRNet, TRNetConfig
+from trnet.ops import tube_mask
+
+
+def head(p, seed=0, **kw):
+    torch.manual_seed(seed)
+    kw = {"d_model": 32, "num_heads": 4, "tube_radius": 8.0, "group_distance": 6.0, **kw}
+    cfg = TRNetConfig(feature_dim=p.feature_dim, num_modes=p.num_modes, horizon=p.horizon, **kw)
+    return TRNet(cfg).double()
+
+
+VARIANTS = [dict(), dict(use_tqsa=False), dict(use_pia=False),
+            dict(use_tqsa=False, use_pia=False), dict(score_head="per_mode"),
+            dict(num_stages=3, tube_radius=[10.0, 6.0, 3.0]),
+            dict(num_stages=2, score_head="per_mode", max_tube_points=5)]
+
+
+@pytest.mark.parametrize("kw", VARIANTS)
+def test_a_fresh_head_is_the_identity(kw):
+    p, s = random_inputs(seed=1)
+    m = head(p, **kw).train()  # dropout on: the zero layers still give the identity
+    r = m(p, s)
+    assert torch.allclose(r.trajectories, p.trajectories, atol=1e-6, rtol=0)
+    assert torch.allclose(r.scores, p.scores, atol=1e-6, rtol=0)
+    assert len(r.stages) == m.config.num_stages
+    for st_out in r.stages:
+        assert torch.allclose(st_out.trajectories, p.trajectories, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("kw", VARIANTS[:5])
+def test_gradients_at_the_identity_are_finite_and_non_zero(kw):
+    p, s = random_inputs(seed=2)
+    future = p.trajectories[:, :, 0] + 0.7  # off every proposal
+    m = head(p, dropout=0.0, **kw)
+    m.loss(m(p, s), future)["total"].backward()
+    grads = {n: q.grad for n, q in m.named_parameters() if q.grad is not None}
+    assert all(torch.isfinite(g).all() for g in grads.values())
+    last_reg = grads["stages.0.reg_head.3.weight"]
+    last_cls = grads["stages.0.cls_head.net.3.weight"]
+    assert last_reg.abs().max() > 0 and last_cls.abs().max() > 0
+    # ...and a step away from the identity moves the output
+    with torch.no_grad():
+        for q in m.parameters():
+            if q.grad is not None:
+                q -= 1e-2 * q.grad
+    r = m(p, s)
+    assert (r.trajectories - p.trajectories).abs().max() > 1e-4
+
+
+def test_identity_init_off_keeps_the_fresh_softmax():
+    p, s = random_inputs(seed=1)
+    r = head(p, identity_init=False).eval()(p, s)
+    assert (r.trajectories - p.trajectories).abs().max() > 1e-2
+    assert (r.scores - p.scores).abs().max() > 1e-2
+
+
+def permute_modes(p, perm):
+    """Permute each agent's modes by its own ``perm [B,N,M]``."""
+    def take(x):
+        idx = perm.reshape(*perm.shape, *([1] * (x.dim() - 3))).expand(*perm.shape, *x.shape[3:])
+        return torch.gather(x, 2, idx)
+    return p.replace(trajectories=take(p.trajectories), scores=take(p.scores),
+                     features=take(p.features))
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 10_000), stages=st.integers(1, 2))
+def test_per_mode_scores_permute_with_the_modes(seed, stages):
+    p, s = random_inputs(seed=seed % 7, M=4)
+    m = perturb(head(p, score_head="per_mode", num_stages=stages), seed=3).eval()
+    g = torch.Generator().manual_seed(seed)
+    B, N, M = p.scores.shape
+    perm = torch.stack([torch.randperm(M, generator=g) for _ in range(B * N)]).reshape(B, N, M)
+    with torch.no_grad():
+        r0, r1 = m(p, s), m(permute_modes(p, perm), s)
+    want = permute_modes(p.replace(trajectories=r0.trajectories, scores=r0.scores,
+                                   features=r0.scales), perm)
+    assert torch.allclose(r1.trajectories, want.trajectories, atol=1e-9)
+    assert torch.allclose(r1.scores, want.scores, atol=1e-9)
+    assert torch.allclose(r1.scales, want.features, atol=1e-9)
+
+
+def test_concat_scores_do_depend_on_the_mode_order():
+    p, s = random_inputs(seed=4, M=4)
+    m = perturb(head(p, score_head="concat"), seed=3).eval()
+    perm = torch.tensor([1, 0, 3, 2]).expand(*p.scores.shape).contiguous()
+    with torch.no_grad():
+        r0, r1 = m(p, s), m(permute_modes(p, perm), s)
+    want = permute_modes(p.replace(scores=r0.scores), perm).scores
+    assert (r1.scores - want).abs().max() > 1e-4  # the slots matter: not order-free
+
+
+def test_one_stage_equals_stage_zero_of_a_cascade():
+    p, s = random_inputs(seed=5)
+    one = perturb(head(p), seed=1).eval()
+    two = head(p, num_stages=2).eval()
+    two.stages[0].load_state_dict(one.stages[0].state_dict())
+    perturb(two.stages[1], seed=9)
+    with torch.no_grad():
+        r1, r2 = one(p, s), two(p, s)
+    assert torch.equal(r1.trajectories, r2.stages[0].trajectories)
+    assert torch.equal(r1.scores, r2.stages[0].scores)
+    assert (r2.trajectories - r1.trajectories).abs().max() > 1e-3  # stage 1 did something
+
+
+def test_stage_k_pools_around_stage_k_minus_1_output(monkeypatch):
+    p, s = random_inputs(seed=6)
+    m = perturb(head(p, num_stages=3, tube_radius=[9.0, 6.0, 4.0]), seed=2).eval()
+    calls = []
+    real = model_mod._tube_mask_grouped
+
+    def spy(traj, pts, pmask, radius, window):
+        out = real(traj, pts, pmask, radius, window)
+        calls.append((traj.clone(), radius, out))
+        return out
+
+    monkeypatch.setattr(model_mod, "_tube_mask_grouped", spy)
+    with torch.no_grad():
+        r = m(p, s)
+    assert [c[1] for c in calls] == [9.0, 6.0, 4.0]
+    b, n = p.target_mask.nonzero(as_tuple=True)
+    inputs = [p.trajectories] + [st_out.trajectories for st_out in r.stages[:-1]]
+    for (traj, radius, mask), expected_in in zip(calls, inputs):
+        assert torch.equal(traj, expected_in[b, n])
+        ref = tube_mask(expected_in[b, n], s.points[b], radius, s.point_mask[b])
+        assert torch.equal(mask, ref)
+    # and the stages really differ, so the check above is not vacuous
+    assert (r.stages[1].trajectories - r.stages[0].trajectories).abs().max() > 1e-3
+
+
+def test_cascade_loss_has_a_term_per_stage():
+    p, s = random_inputs(seed=7)
+    future = p.trajectories[:, :, 0] + 0.3
+    m = perturb(head(p, num_stages=2, stage_loss_weights=[0.5, 1.0], dropout=0.0), seed=1)
+    out = m.loss(m(p, s), future)
+    assert set(out) == {"total", "reg", "cls", "stage0", "stage1"}
+    assert torch.allclose(out["total"], 0.5 * out["stage0"] + out["stage1"])
+    out["total"].backward()
+    assert all(q.grad is not None for q in m.stages[1].parameters() if q.requires_grad)
+
+
+def test_config_checks_and_legacy_defaults(tmp_path):
+    base = dict(feature_dim=8, num_modes=3, horizon=5)
+    with pytest.raises(ValueError, match="tube_radius.*one value per stage"):
+        TRNetConfig(**base, num_stages=2, tube_radius=[5.0])
+    with pytest.raises(ValueError, match="identity_init"):
+        TRNetConfig(**base, predict_residual=False)
+    with pytest.raises(ValueError, match="score_head"):
+        TRNetConfig(**base, score_head="softmax")
+    with pytest.raises(ValueError, match="stage_loss_weights"):
+        TRNetConfig(**base, num_stages=2, stage_loss_weights=[1.0])
+    # a config saved before these fields existed keeps the behaviour it was trained with
+    path = tmp_path / "old.json"
+    path.write_text(json.dumps(base))
+    old = TRNetConfig.load(path)
+    assert (old.identity_init, old.score_head, old.num_stages) == (False, "concat", 1)
+    assert TRNetConfig(**base).identity_init  # new heads start at the identity
+
+
+def test_a_head_saved_before_the_cascade_loads(tmp_path):
+    """The state-dict layout before ``stages`` (top-level layers) still loads, to the same
+    outputs."""
+    from trnet.checkpoint import CONFIG_NAME, WEIGHTS_NAME, save_tensors
+
+    p, s = random_inputs(seed=8)
+    new = perturb(head(p, identity_init=False), seed=4).eval()
+    legacy = {}
+    for k, v in new.state_dict().items():
+        k = k[len("stages.0."):]
+        legacy[k.replace("cls_head.net.", "cls_head.")] = v
+    d = tmp_path / "legacy"
+    d.mkdir()
+    cfg = {k: v for k, v in new.config.to_dict().items()
+           if k not in ("identity_init", "score_head", "num_stages", "stage_loss_weights")}
+    (d / CONFIG_NAME).write_text(json.dumps(cfg))
+    save_tensors(d / WEIGHTS_NAME, legacy, metadata={"format": "trnet-head"})
+    loaded = TRNet.from_pretrained(d).double().eval()
+    with torch.no_grad():  # the file holds float32 weights
+        assert torch.allclose(loaded(p, s).trajectories, new.float().double()(p, s).trajectories,
+                              atol=1e-9)
