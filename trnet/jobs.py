@@ -372,10 +372,28 @@ def evaluate_heads(heads: dict[str, nn.Module], cache: ProposalCache,
     results = {}
     for name in heads:
         results[name] = summarise(ms["first"], ms[name], ks, convention)
+        results[name]["per_target"] = per_target_changes(ms["first"][ks[0]], ms[name][ks[0]])
         if f"{name} vs first" in both:
             results[name]["paired"] = both[f"{name} vs first"]
     return results, {f"{b} vs {a}": both[f"{b} vs {a}"] for a, b in pairs
                      if f"{b} vs {a}" in both}
+
+
+def per_target_changes(first: ForecastMetrics, refined: ForecastMetrics) -> dict:
+    """What an average hides: per target (paired samples), the share made worse in minFDE by
+    more than 0.5 m and 1 m (and better by more than 1 m), and the misses the refinement
+    creates (``new_misses``: a hit before, a miss after) against those it fixes."""
+    a, b = first.samples(), refined.samples()
+    if a["minFDE"].shape != b["minFDE"].shape:
+        raise ValueError(f"per_target_changes: expected paired samples, got {a['minFDE'].numel()}"
+                         f" and {b['minFDE'].numel()}")
+    n = max(1, a["minFDE"].numel())
+    d = b["minFDE"] - a["minFDE"]
+    new = int(((a["MR"] == 0) & (b["MR"] == 1)).sum())
+    fixed = int(((a["MR"] == 1) & (b["MR"] == 0)).sum())
+    return {"worse_0.5m": float((d > 0.5).sum()) / n, "worse_1m": float((d > 1.0).sum()) / n,
+            "better_1m": float((d < -1.0).sum()) / n, "new_misses": new, "fixed_misses": fixed,
+            "samples": int(a["minFDE"].numel())}
 
 
 def paired_comparison(ms: dict[str, dict[int, ForecastMetrics]],
