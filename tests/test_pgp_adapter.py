@@ -155,7 +155,7 @@ def test_features_are_cluster_means_of_hidden_features_brute_force():
         lambda m, a, o: captured.setdefault("h", []).append(a[0].detach()))
     hook2 = port.decoder.clusterer.register_forward_hook(
         lambda m, a, o: captured.setdefault("labels", []).append(o["labels"]))
-    ad = PGPAdapter(seed=3, chunk_size=2)
+    ad = PGPAdapter(seed=3, chunk_size=2, mode_order="cluster")  # mode k = label k
     with torch.no_grad():
         props, _ = ad(port, pb)
     hook.remove()
@@ -213,8 +213,8 @@ def test_score_sources():
     port = small_pgp()
     pb = pgp_batch()
     with torch.no_grad():
-        size, _ = PGPAdapter(seed=0, score_source="cluster_size")(port, pb)
-        probs, _ = PGPAdapter(seed=0, score_source="pgp_probs")(port, pb)
+        size, _ = PGPAdapter(seed=0, score_source="cluster_size", mode_order="cluster")(port, pb)
+        probs, _ = PGPAdapter(seed=0, score_source="pgp_probs", mode_order="cluster")(port, pb)
     m = pb.agent_mask
     h10 = sum(1 / k for k in range(1, 11))
     ranks = sorted(probs.scores[m][0].tolist(), reverse=True)
@@ -224,6 +224,26 @@ def test_score_sources():
     assert torch.equal(size.trajectories, probs.trajectories)
     with pytest.raises(ValueError, match="score_source"):
         PGPAdapter(score_source="logits")
+
+
+def test_modes_come_in_score_order_whatever_the_kmeans_labels():
+    port = small_pgp()
+    pb = pgp_batch(seed=3)
+    with torch.no_grad():
+        by_score, _ = PGPAdapter(seed=1)(port, pb)
+        by_label, _ = PGPAdapter(seed=1, mode_order="cluster")(port, pb)
+    m = pb.agent_mask
+    s = by_score.scores[m]
+    assert (s[:, 1:] <= s[:, :-1]).all()  # most likely first
+    # the same modes, only reordered: each (trajectory, score, feature) triple is kept
+    for a, b in zip(m.nonzero().tolist(), m.nonzero().tolist()):
+        x, y = tuple(a), tuple(b)
+        order = torch.sort(by_label.scores[y], descending=True, stable=True).indices
+        assert torch.equal(by_score.trajectories[x], by_label.trajectories[y][order])
+        assert torch.equal(by_score.features[x], by_label.features[y][order])
+        assert torch.equal(by_score.scores[x], by_label.scores[y][order])
+    with pytest.raises(ValueError, match="mode_order"):
+        PGPAdapter(mode_order="random")
 
 
 # --- frames -------------------------------------------------------------------------------------
@@ -243,7 +263,7 @@ def test_agent_frame_is_y_forward_x_right():
 def test_proposals_are_model_modes_rotated_into_the_scene_frame():
     port = small_pgp()
     pb = pgp_batch(seed=2)
-    ad = PGPAdapter(seed=4)
+    ad = PGPAdapter(seed=4, mode_order="cluster")
     with torch.no_grad():
         props, ctx = ad(port, pb)
         run = PGPAdapter(seed=4).run(port, pb)

@@ -67,8 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--head-option", action="append", default=[], metavar="KEY=VALUE",
                    help="any TRNetConfig field, e.g. tube_radius=30 (JSON value)")
     p.add_argument("--val-fraction", type=float, default=0.0,
-                   help="hold out this fraction of the cache (its last scenes) for per-epoch "
-                        "validation")
+                   help="validation split that picks the kept epoch: this fraction of the "
+                        "cache (its last scenes); 0 (default): every 10th scene")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("cache", help="run a frozen first stage once and cache its proposals")

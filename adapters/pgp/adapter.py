@@ -60,6 +60,7 @@ from .inputs import PGPInputConfig
 from .loss import PGPLoss
 
 SCORE_SOURCES = ("cluster_size", "pgp_probs")
+MODE_ORDERS = ("score", "cluster")
 OFFICIAL_CLUSTERING = ("replace", "recover")
 
 
@@ -148,6 +149,10 @@ class PGPAdapter:
             (default: the batch maxima).
         with_loss: report PGP's training loss (``loss``, a :class:`.loss.PGPLoss`) on the target
             rows in ``Proposals.first_stage_loss`` when the predictor is in training mode.
+        mode_order: ``"score"`` (default): each agent's modes sorted by descending score (ties
+            keep the cluster order), so mode ``m`` means "the m-th most likely" whatever k-means
+            labelled it; ``"cluster"``: the k-means label order, which carries no meaning (what
+            heads trained before this option saw).
     """
 
     def __init__(self, score_source: str = "cluster_size",
@@ -156,7 +161,8 @@ class PGPAdapter:
                  seed: int | None = None, official_clustering: str = "replace",
                  max_nodes: int | None = None, max_edges: int | None = None,
                  max_vehicles: int | None = None, max_pedestrians: int | None = None,
-                 with_loss: bool = True, loss: PGPLoss | None = None) -> None:
+                 with_loss: bool = True, loss: PGPLoss | None = None,
+                 mode_order: str = "score") -> None:
         if score_source not in SCORE_SOURCES:
             raise ValueError(f"PGPAdapter(score_source): expected one of {SCORE_SOURCES}, got "
                              f"{score_source!r}")
@@ -165,6 +171,10 @@ class PGPAdapter:
                              f"{OFFICIAL_CLUSTERING}, got {official_clustering!r}")
         if chunk_size < 1:
             raise ValueError(f"PGPAdapter(chunk_size): expected >= 1, got {chunk_size}")
+        if mode_order not in MODE_ORDERS:
+            raise ValueError(f"PGPAdapter(mode_order): expected one of {MODE_ORDERS}, got "
+                             f"{mode_order!r}")
+        self.mode_order = mode_order
         self.score_source = score_source
         self.input_config = input_config or PGPInputConfig()
         self.agent_types = tuple(agent_types)
@@ -346,6 +356,12 @@ class PGPAdapter:
             scores = run.counts.to(dtype) / run.counts.sum(-1, keepdim=True).to(dtype)
         else:
             scores = run.probs / run.probs.sum(-1, keepdim=True)
+        feats_rows = run.features
+        if self.mode_order == "score":  # [R,K]: most likely first, ties in cluster order
+            order = torch.sort(scores, dim=-1, descending=True, stable=True).indices
+            traj_scene = traj_scene.gather(1, order[..., None, None].expand_as(traj_scene))
+            scores = scores.gather(1, order)
+            feats_rows = feats_rows.gather(1, order[..., None].expand_as(feats_rows))
         b, n = pb.rows[:, 0].to(device), pb.rows[:, 1].to(device)
         D = run.features.shape[-1]
         trajectories = torch.zeros(B, N, K, T, 2, device=device, dtype=dtype)
@@ -353,7 +369,7 @@ class PGPAdapter:
         features = torch.zeros(B, N, K, D, device=device, dtype=run.features.dtype)
         trajectories[b, n] = traj_scene
         all_scores[b, n] = scores
-        features[b, n] = run.features
+        features[b, n] = feats_rows
         return Proposals(trajectories=trajectories, scores=all_scores, features=features,
                          origins=pb.origins.to(device, dtype), headings=pb.headings.to(device, dtype),
                          agent_mask=pb.agent_mask.to(device),

@@ -36,7 +36,7 @@ from .model import PGP
 
 ADAPTER_JSON = "pgp_adapter.json"
 ADAPTER_KEYS = ("score_source", "seed", "max_agents", "history_s", "official_clustering",
-                "chunk_size", "with_loss")
+                "chunk_size", "with_loss", "mode_order")
 
 
 def window_steps(dt: float, history_s: float, future_s: float) -> tuple[int, int]:
@@ -82,6 +82,9 @@ def load_first_stage(directory: str | Path):  # type: ignore[no-untyped-def]
                          input_config=cfg, seed=opts.get("seed"),
                          official_clustering=opts.get("official_clustering", "replace"),
                          chunk_size=opts.get("chunk_size", 64),
-                         with_loss=opts.get("with_loss", True))
+                         with_loss=opts.get("with_loss", True),
+                         # folders written before mode_order existed were trained on the
+                         # k-means label order
+                         mode_order=opts.get("mode_order", "cluster"))
     batcher = make_batcher(opts.get("history_s", 3.0), cfg.future_s, opts.get("max_agents", 64))
     return FirstStage(load_pgp(directory), adapter, batcher)

@@ -270,7 +270,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     pgp_history = train_pgp(model, samples, work / "pgp_train", args)
     model.eval()
     options = {"score_source": "cluster_size", "seed": args.seed, "max_agents": args.max_agents,
-               "history_s": HISTORY_S}
+               "history_s": HISTORY_S, "mode_order": "score"}
     save_first_stage(model, work / "first_stage", **options)
     times["pgp_train"] = time.time() - t
 
