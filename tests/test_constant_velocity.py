@@ -60,7 +60,7 @@ def test_straight_constant_velocity_is_exact(speed, heading, x0, y0):
 
 @pytest.mark.parametrize("yaw", [0.4, -0.4])
 def test_constant_turn_mode_is_exact(yaw):
-    cfg = ConstantVelocityConfig(window=1)  # the last step's velocity: the heading at mid-step
+    cfg = ConstantVelocityConfig(window_s=0.1)  # the last step's velocity: heading at mid-step
     batch = collate([arc_scene(10.0, yaw, 0.3, 5.0, -7.0)], P, F)
     out = ConstantVelocity(cfg)(batch)
     mode = cfg.yaw_rates.index(yaw)
@@ -94,8 +94,11 @@ def test_rigid_motion_equivariance(angle, dx, dy, seed):
 def test_config_errors_name_the_fields():
     with pytest.raises(ValueError, match="yaw_rates"):
         ConstantVelocityConfig(speed_factors=(1.0, 0.5), yaw_rates=(0.0,), mode_logits=(0.0, 0.0))
-    with pytest.raises(ValueError, match="window"):
-        ConstantVelocityConfig(window=0)
+    with pytest.raises(ValueError, match="window_s"):
+        ConstantVelocityConfig(window_s=0)
+    with pytest.raises(ValueError, match="dt"):
+        ConstantVelocityConfig(dt=0.0)
+    assert ConstantVelocityConfig(dt=0.5).window == 1 and ConstantVelocityConfig().window == 5
 
 
 def test_wrap_and_train_a_head_on_it():

@@ -218,6 +218,8 @@ def cmd_cache(args: argparse.Namespace) -> int:
 
     info, first = _first_stage(args)
     scenes = load_split(args, info.get("past", 20), info.get("future", 30))
+    if info.get("adapter") == "cv":
+        first = jobs.cv_first_stage(None, info["past"], info["future"], dt=scenes[0].dt)
     jobs.build_cache(first, scenes, args.out, batch_size=args.batch_size,
                      meta={"adapter": args.adapter, "weights": str(args.weights),
                            "data": args.data, "map": args.map, "split": args.split})
@@ -244,13 +246,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
             raise ValueError("trnet eval: expected --weights DIR --data SPEC, --adapter cv "
                              "--data SPEC [--head DIR], or --cache CACHE --head DIR")
         info, first = _first_stage(args)
+        scenes = load_split(args, info.get("past", 20), info.get("future", 30))
+        if info.get("adapter") == "cv":  # the floor rolls out at the scenes' own rate
+            first = jobs.cv_first_stage(None, info["past"], info["future"], dt=scenes[0].dt)
         if args.head:
             head = TRNet.from_pretrained(args.head)
         elif args.weights:
             head = TRNet.from_pretrained(Path(args.weights) / "trnet")
         else:
             head = None  # --adapter cv alone: the floor's own table
-        scenes = load_split(args, info.get("past", 20), info.get("future", 30))
         result = jobs.evaluate_two_stage(first, head, scenes, convention=args.convention, ks=ks,
                                          batch_size=args.batch_size)
     print(jobs.format_table(result))

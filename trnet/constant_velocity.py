@@ -1,7 +1,7 @@
 """A constant-velocity first stage: the trivial floor every learned first stage must beat.
 
-No learning. Each agent's velocity is its mean displacement over the last ``window`` observed
-steps; its modes roll that velocity forward under a few speed factors and constant turn rates:
+No learning. Each agent's velocity is its mean displacement over the last ``window_s`` seconds
+of observed steps; its modes roll that velocity forward under a few speed factors and constant turn rates:
 
     mode m:  speed  v * speed_factors[m],  heading  psi + yaw_rates[m] * t
 
@@ -29,8 +29,8 @@ FEATURE_DIM = 16
 class ConstantVelocityConfig:
     past: int = 20
     horizon: int = 30
-    dt: float = 0.1  # seconds per step
-    window: int = 5  # observed steps averaged for the velocity
+    dt: float = 0.1  # seconds per step (the scenes' rate)
+    window_s: float = 0.5  # seconds of observed steps averaged for the velocity
     speed_factors: tuple[float, ...] = (1.0, 0.8, 1.2, 1.0, 1.0, 0.5)
     yaw_rates: tuple[float, ...] = (0.0, 0.0, 0.0, 0.4, -0.4, 0.0)  # rad/s, CCW positive
     mode_logits: tuple[float, ...] = (1.0, 0.0, 0.0, 0.0, 0.0, -0.5)
@@ -41,8 +41,16 @@ class ConstantVelocityConfig:
             raise ValueError(f"ConstantVelocityConfig: speed_factors, yaw_rates and mode_logits "
                              f"must have one value per mode; got {m}, {len(self.yaw_rates)} and "
                              f"{len(self.mode_logits)}")
-        if self.window < 1:
-            raise ValueError(f"ConstantVelocityConfig.window: expected >= 1, got {self.window}")
+        if not self.dt > 0:
+            raise ValueError(f"ConstantVelocityConfig.dt: expected > 0 seconds, got {self.dt}")
+        if not self.window_s > 0:
+            raise ValueError(f"ConstantVelocityConfig.window_s: expected > 0 seconds, got "
+                             f"{self.window_s}")
+
+    @property
+    def window(self) -> int:
+        """Steps averaged for the velocity (at least 1)."""
+        return max(1, round(self.window_s / self.dt))
 
     @property
     def num_modes(self) -> int:

@@ -122,5 +122,5 @@ def draw(first, head: TRNet, scenes, path: Path) -> Path:  # type: ignore[no-unt
             proposals=p.trajectories[b, n].numpy(), proposal_scores=p.scores[b, n].numpy(),
             refined=r.trajectories[b, n].numpy(), refined_scores=r.scores[b, n].numpy(),
             points=scene.points[b][pm].numpy(), title=f"{batch.scene_ids[b]} (agent {n})"))
-    return plot_examples(items, path, head.config.tube_radius,
+    return plot_examples(items, path, head.config.stage_tube_radius(0),
                          suptitle="TRNet refinement on held-out simulated scenes")

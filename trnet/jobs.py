@@ -54,13 +54,13 @@ def baseline_first_stage(directory: str | Path | None = None, predictor: nn.Modu
 
 
 def cv_first_stage(directory: str | Path | None = None, past: int = 20, future: int = 30,
-                   max_agents: int = 64) -> FirstStage:
-    """The constant-velocity floor (:mod:`trnet.constant_velocity`): no weights, so
-    ``directory`` is ignored."""
+                   max_agents: int = 64, dt: float = 0.1) -> FirstStage:
+    """The constant-velocity floor (:mod:`trnet.constant_velocity`) for windows of ``past`` and
+    ``future`` steps of ``dt`` seconds: no weights, so ``directory`` is ignored."""
     from trnet.constant_velocity import (ConstantVelocity, ConstantVelocityAdapter,
                                          ConstantVelocityConfig)
 
-    cv = ConstantVelocity(ConstantVelocityConfig(past=past, horizon=future))
+    cv = ConstantVelocity(ConstantVelocityConfig(past=past, horizon=future, dt=dt))
     return FirstStage(cv, ConstantVelocityAdapter(),
                       lambda scenes: collate(scenes, past, future, max_agents=max_agents))
 
