@@ -213,13 +213,14 @@ def carve_validation(indices: Sequence[int], every: int = VAL_EVERY) -> tuple[li
     return [i for i in idx if i not in chosen], val
 
 
-def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: TRNetConfig, tcfg: TrainConfig,
+def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: TrainConfig,
                indices: Sequence[int] | None = None, progress: bool = True,
                resume: bool = True, val_indices: Sequence[int] | None = None,
                stop_after_epochs: int | None = None, convention: str = "argoverse",
                k: int | None = None) -> TRNet:
-    """Train a TRNet head on cached proposals (the first stage never runs) and keep its best
-    epoch on validation; the head goes to ``out_dir/trnet``.
+    """Train a head (``hcfg``: a :class:`TRNetConfig`, or a SmartRefine config) on cached
+    proposals (the first stage never runs) and keep its best epoch on validation; the head goes
+    to ``out_dir/trnet``.
 
     Validation: ``val_indices``, or by default every 10th of ``indices``
     (:func:`carve_validation`), which are then not fitted; ``val_indices=[]`` keeps the last
@@ -228,14 +229,16 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: TRNetConfig, tcf
     the best is kept, so the head is never worse than the identity on validation.
     ``out_dir/trnet/selection.json`` records the kept epoch and the validation curve.
     """
+    from trnet.heads import build_head, load_head
+
     torch.manual_seed(tcfg.seed)
-    head = TRNet(hcfg)
+    head = build_head(hcfg)
     idx = list(range(len(cache))) if indices is None else list(indices)
     if val_indices is None:
         idx, val = carve_validation(idx)
     else:
         val = list(val_indices)
-    k = k or min(6, hcfg.num_modes)
+    k = k or min(6, cache.index["num_modes"])
     out = Path(out_dir)
     best_dir, curve_path = out / "trnet_train" / "best", out / "trnet_train" / "selection.json"
 
@@ -279,7 +282,7 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: TRNetConfig, tcf
         on_epoch_end=on_epoch_end, count=lambda b: b.proposals.batch_size,
         stop_after_epochs=stop_after_epochs)
     if val:
-        head = TRNet.from_pretrained(best_dir)
+        head = load_head(best_dir)
     head.eval().save_pretrained(out / "trnet")
     if val:
         atomic_write_text(out / "trnet" / "selection.json", json.dumps(selection, indent=2) + "\n")

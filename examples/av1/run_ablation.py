@@ -77,7 +77,7 @@ def main() -> None:
         if map_kind != "navmap" and "navmap" in args.maps:
             continue  # heads only on the map-aware first stage (TQSA needs the map)
         heads = {}
-        for name in args.variants.split(","):
+        for name in filter(None, args.variants.split(",")):
             out = run / f"head_{name}"
             if not (out / "trnet" / "trnet.safetensors").is_file():
                 hcfg = jobs.head_config_for(cache, **VARIANTS[name])
@@ -85,6 +85,8 @@ def main() -> None:
                                 TrainConfig(epochs=args.head_epochs, batch_size=args.batch_size),
                                 indices=train_idx)
             heads[name] = TRNet.from_pretrained(out / "trnet")
+        if not heads:
+            continue
         # one pass; paired bootstraps over the held-out targets: is a gap resolved?
         per_head, results[key]["paired"] = jobs.evaluate_heads(heads, cache, held_idx)
         results[key].update(per_head)
