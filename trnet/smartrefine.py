@@ -278,7 +278,8 @@ def context_edges(anchors: Tensor, radius: Tensor, b_idx: Tensor, o: Tensor, rot
     ``b_idx [T]`` and frames ``o [T,2]``, ``rot [T,2,2]``. With ``max_points``, each anchor keeps
     its nearest ones. Never builds a ``[T,M,S,L]`` tensor: targets are processed in chunks; in
     each, a point is a candidate only inside the box of the target's anchors grown by its
-    largest radius (a coarse bound), and only candidates are measured against every anchor.
+    largest radius (a coarse bound), and only candidates are measured against every anchor, a
+    chunk of candidates at a time (at most ``CHUNK_ELEMENTS`` floats alive in either step).
     """
     T, M, S, _ = anchors.shape
     L = scene.num_points
@@ -293,11 +294,13 @@ def context_edges(anchors: Tensor, radius: Tensor, b_idx: Tensor, o: Tensor, rot
             pts = to_local(scene.points[b_idx[sl]].to(anchors.dtype), o[sl], rot[sl])  # [Tc,L,2]
             box = ((pts >= lo[sl, None]) & (pts <= hi[sl, None])).all(-1)
             ct, cl = (box & scene.point_mask[b_idx[sl]]).nonzero(as_tuple=True)  # candidates
-            p = pts[ct, cl]  # [P,2]
-            rel = p[:, None, None] - anchors[a + ct]  # [P,M,S,2]
-            inside = rel.square().sum(-1) < radius[a + ct].square()[:, :, None]
-            pi, m, s = inside.nonzero(as_tuple=True)
-            outs.append((a + ct[pi], m, s, cl[pi], rel[pi, m, s]))
+            per = max(1, CHUNK_ELEMENTS // (2 * M * S))
+            for c in range(0, ct.numel(), per):
+                pt, pl = a + ct[c:c + per], cl[c:c + per]
+                rel = pts[pt - a, pl][:, None, None] - anchors[pt]  # [P,M,S,2]
+                inside = rel.square().sum(-1) < radius[pt].square()[:, :, None]
+                pi, m, s = inside.nonzero(as_tuple=True)
+                outs.append((pt[pi], m, s, pl[pi], rel[pi, m, s]))
     if not outs:
         z = torch.zeros(0, dtype=torch.long, device=dev)
         return ContextEdges(z, z, z, z, anchors.new_zeros(0, 2))
@@ -373,8 +376,10 @@ class SmartRefine(nn.Module):
         self.cls_head = mlp(d, d, 1)  # per mode
         self.quality_cell = nn.GRUCell(d, d)
         self.quality_head = mlp(d, d, 1)
-        if cfg.identity_init:
-            for last in (self.loc_head[-1], self.cls_head[-1]):
+        if cfg.identity_init:  # zero corrections of the trajectories and the logits
+            for head in (self.loc_head, self.cls_head):
+                last = head[-1]
+                assert isinstance(last, nn.Linear)
                 nn.init.zeros_(last.weight)
                 nn.init.zeros_(last.bias)
 
@@ -383,7 +388,7 @@ class SmartRefine(nn.Module):
         cfg = self.config
         proposals.validate()
         self._check_sizes(proposals)
-        B, N, M, F, _ = proposals.trajectories.shape
+        B, N, M = proposals.trajectories.shape[:3]
         if scene is None:
             scene = SceneContext.empty(B, proposals.trajectories.device)
         scene.validate(B, cfg.num_point_types)
@@ -405,34 +410,32 @@ class SmartRefine(nn.Module):
         scale = torch.ones_like(y)
         feat = self.feature_proj(feats[b, n])  # [T,M,d]
         state = feat
-        hidden = self.quality_cell(rearrange(feat.detach(), "t m d -> (t m) d"))  # [T*M,d]
-        qualities = [self._quality(hidden, 0, M)]  # [T,M] each
+        hidden = self._cell(feat, None)  # the quality GRU's state [T,M,d]
+        qualities = [self._quality(hidden, 0)]  # [T,M] each: the input's, then per iteration
 
-        adaptive = cfg.stop_threshold is not None and not self.training
+        threshold = cfg.stop_threshold if not self.training else None
         active = torch.ones(T, dtype=torch.bool, device=y.device)
-        if adaptive:
-            summary = (qualities[0] * logits.softmax(-1)).sum(-1)  # [T]
-            active = summary < cfg.stop_threshold
+        if threshold is not None:
+            active = (qualities[0] * logits.softmax(-1)).sum(-1) < threshold
         used = torch.zeros(T, dtype=torch.long, device=y.device)
 
         outputs: list[SmartRefined] = []
         for i in range(cfg.refine_num):
-            if adaptive and not bool(active.any()):
+            if threshold is not None and not bool(active.any()):
                 break
-            sel = active.nonzero().squeeze(1) if adaptive else slice(None)
+            sel = active.nonzero().squeeze(1)  # the targets still refining (all, by default)
             step = self._iteration(i, y[sel], logits[sel], feat[sel], state[sel], b[sel],
                                    o[sel], rot[sel], scene)
-            h_sel = self.quality_cell(rearrange(step.state.detach(), "t m d -> (t m) d"),
-                                      hidden.view(T, M, hidden.shape[-1])[sel].flatten(0, 1))
+            h_sel = self._cell(step.state, hidden[sel])
             q = qualities[-1].clone()
-            q[sel] = self._quality(h_sel, i + 1, M)
-            keep = torch.ones(T, dtype=torch.bool, device=y.device)
-            if adaptive:
-                keep, active = self._stop_rule(active, sel, qualities[-1], logits, q, step.logits)
+            q[sel] = self._quality(h_sel, i + 1)
+            keep = active
+            if threshold is not None:
+                keep, active = self._stop_rule(active, sel, qualities[-1], logits, q, step.logits,
+                                               threshold)
             y, logits = _merge(y, step.loc, sel, keep), _merge(logits, step.logits, sel, keep)
             scale, state = _merge(scale, step.scale, sel, keep), _merge(state, step.state, sel, keep)
-            hidden = _merge(hidden.view(T, M, hidden.shape[-1]), h_sel.view(-1, M, hidden.shape[-1]), sel,
-                            keep).flatten(0, 1)
+            hidden = _merge(hidden, h_sel, sel, keep)
             used = used + keep.long()
             qualities.append(q)
             outputs.append(self._scatter(proposals, traj, scores, b, n, o, rot, y, scale, logits))
@@ -478,7 +481,7 @@ class SmartRefine(nn.Module):
                              f"stages and quality), got {type(refined).__name__} with "
                              f"stages={None if refined.stages is None else len(refined.stages)}")
         p = refined.proposals
-        B, N, M, F, _ = refined.trajectories.shape
+        B, N, _, F, _ = refined.trajectories.shape
         if future.shape != (B, N, F, 2):
             raise ValueError(f"SmartRefine.loss(future): expected shape {[B, N, F, 2]}, got "
                              f"{list(future.shape)}")
@@ -565,7 +568,7 @@ class SmartRefine(nn.Module):
         """One refinement pass for ``T`` targets: ``y [T,M,F,2]`` (target frame), ``logits
         [T,M]``, ``feat``/``state [T,M,d]``, their scenes ``b [T]`` and frames ``o``, ``rot``."""
         cfg = self.config
-        T, M, F, _ = y.shape
+        M = y.shape[1]
         slot = self.iter_embed[i + 1]
         x = state + self.traj_embed(rearrange(y, "t m f c -> t m (f c)")) + slot
         yd = y.detach()
@@ -593,8 +596,9 @@ class SmartRefine(nn.Module):
         new_logits = logits.log_softmax(-1) + corr if cfg.identity_init else corr
         return IterationOutput(y + delta, scale, new_logits, state_out)
 
-    def _stop_rule(self, active: Tensor, sel: Tensor, q_old: Tensor, logits_old: Tensor,
-                   q_new: Tensor, logits_sel: Tensor) -> tuple[Tensor, Tensor]:
+    @staticmethod
+    def _stop_rule(active: Tensor, sel: Tensor, q_old: Tensor, logits_old: Tensor,
+                   q_new: Tensor, logits_sel: Tensor, threshold: float) -> tuple[Tensor, Tensor]:
         """The paper's adaptive iterations, per target (``[T]`` bools): a target's score is its
         quality averaged over the modes with their probabilities. Returns ``keep`` (take this
         iteration's output: active and not worse than before) and the next ``active`` (kept and
@@ -604,12 +608,17 @@ class SmartRefine(nn.Module):
         p_new[sel] = logits_sel.softmax(-1)
         s_old, s_new = (q_old * p_old).sum(-1), (q_new * p_new).sum(-1)
         keep = active & (s_new >= s_old)
-        return keep, keep & (s_new < self.config.stop_threshold)
+        return keep, keep & (s_new < threshold)
 
-    def _quality(self, hidden: Tensor, slot: int, M: int) -> Tensor:
-        """GRU state ``[T*M,d]`` -> quality score ``[T,M]`` in [0, 1]."""
-        z = self.quality_head(hidden + self.iter_embed[slot]).squeeze(-1)
-        return torch.sigmoid(z).view(-1, M)
+    def _cell(self, x: Tensor, h: Tensor | None) -> Tensor:
+        """One step of the quality GRU over the (detached) states ``x [T,M,d]`` -> ``[T,M,d]``."""
+        T, M, d = x.shape
+        flat = None if h is None else h.reshape(T * M, d)
+        return self.quality_cell(x.detach().reshape(T * M, d), flat).view(T, M, d)
+
+    def _quality(self, hidden: Tensor, slot: int) -> Tensor:
+        """GRU state ``[T,M,d]`` -> quality score ``[T,M]`` in [0, 1]."""
+        return torch.sigmoid(self.quality_head(hidden + self.iter_embed[slot]).squeeze(-1))
 
     def _scatter(self, proposals: Proposals, traj: Tensor, scores: Tensor, b: Tensor, n: Tensor,
                  o: Tensor, rot: Tensor, y: Tensor, scale: Tensor, logits_t: Tensor
@@ -635,7 +644,7 @@ class SmartRefine(nn.Module):
                                  f"got {got}")
 
 
-def _merge(old: Tensor, new: Tensor, sel: Tensor | slice, keep: Tensor) -> Tensor:
+def _merge(old: Tensor, new: Tensor, sel: Tensor, keep: Tensor) -> Tensor:
     """``old [T,...]`` with rows ``sel`` replaced by ``new`` where ``keep[sel]``."""
     out = old.clone()
     k = keep[sel]
