@@ -322,7 +322,16 @@ def test_loss_has_a_term_per_iteration_and_a_quality_target():
         m.loss(r, future[:, :, :3])
 
 
-def test_overfits_a_known_correction():
+@pytest.fixture
+def one_thread():
+    """Small ops on busy cores: a second intra-op thread only adds contention."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_overfits_a_known_correction(one_thread):
     p, s, future = synthetic_correction(S=16)
     torch.manual_seed(0)
     m = SmartRefine(SmartRefineConfig(8, 6, 12, d_model=32, num_heads=4, dropout=0.0,

@@ -463,8 +463,8 @@ class SmartRefine(nn.Module):
             future_mask: ``[B,N,F]`` bool, valid steps (default all).
 
         Per iteration ``k``: the best mode ``m*`` minimises the ADE over valid steps; ``reg`` is
-        the Laplace NLL of ``m*`` (summed over x/y in the target's frame, averaged over valid
-        steps, then over targets), ``cls`` the cross-entropy toward ``softmax(-ADE /
+        the Laplace NLL of ``m*`` (per coordinate, as SmartRefine's: averaged over x/y in the
+        target's frame, over valid steps, then over targets; TRNet sums x and y), ``cls`` the cross-entropy toward ``softmax(-ADE /
         cls_temperature)``. ``quality`` is the L1 error of the quality score at each output's best
         mode (the input and every iteration) against that output's normalised improvement,
         ``clamp((e_max - e_k) / (e_max - e_min), 0, 1)`` with ``e_k`` the best mode's ADE and
@@ -518,7 +518,7 @@ class SmartRefine(nn.Module):
             loc, ade = ade_of(r.trajectories)
             best = ade.detach().argmin(-1)
             lb, sb = loc[ar, best], r.scales[b, n][ar, best]  # [T,F,2]
-            nll = (torch.log(2 * sb) + (gt - lb).abs() / sb).sum(-1)  # [T,F]
+            nll = (torch.log(2 * sb) + (gt - lb).abs() / sb).mean(-1)  # [T,F], per coordinate
             reg = ((nll * mask).sum(-1) / steps).mean()
             soft = (-ade.detach() / cfg.cls_temperature).softmax(-1)
             cls = -(soft * r.logits[b, n].log_softmax(-1)).sum(-1).mean()
