@@ -135,3 +135,40 @@ def test_cli_eval_adapter_cv(tmp_path, capsys):
     result = json.loads(out.read_text())
     assert result["refined"] is None
     assert result["first_stage"]["minFDE"] < 1e-2  # straight constant-velocity targets
+
+
+def test_cli_takes_your_own_first_stage_as_an_import_path(tmp_path, capsys, monkeypatch):
+    """``--adapter MODULE:CALLABLE`` in ``trnet cache`` and ``trnet eval``, here with the floor
+    wrapped as a user's module."""
+    import json
+    import sys
+
+    from trnet import cli
+    from trnet.cache import ProposalCache
+    from trnet.data.store import save_scenes
+
+    (tmp_path / "my_first_stage.py").write_text(
+        "from trnet import jobs\n"
+        "def make(weights_dir):\n"
+        "    assert weights_dir is None\n"
+        "    return jobs.cv_first_stage(None, 20, 30)\n"
+        "def wrong(weights_dir):\n"
+        "    return 42\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    scenes = [arc_scene(5.0 + i, 0.0, 0.1 * i, 10.0 * i, 0.0, seed=i) for i in range(6)]
+    for i, s in enumerate(scenes):
+        s.scene_id = str(i)
+    save_scenes(scenes, tmp_path / "store")
+    data = f"scenes:{tmp_path / 'store'}"
+    assert cli.main(["cache", "--adapter", "my_first_stage:make", "--data", data,
+                     "--out", str(tmp_path / "cache")]) == 0
+    assert len(ProposalCache(tmp_path / "cache")) == 6
+    assert cli.main(["eval", "--adapter", "my_first_stage:make", "--data", data,
+                     "--json", str(tmp_path / "r.json")]) == 0
+    assert json.loads((tmp_path / "r.json").read_text())["first_stage"]["minFDE"] < 1e-2
+    capsys.readouterr()
+    assert cli.main(["eval", "--adapter", "my_first_stage:nope", "--data", data]) != 0
+    assert "cannot import 'nope'" in capsys.readouterr().err
+    sys.modules.pop("my_first_stage", None)
+    with pytest.raises(TypeError, match="FirstStage"):
+        cli.main(["eval", "--adapter", "my_first_stage:wrong", "--data", data])

@@ -44,6 +44,11 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-resume", action="store_true", help="ignore an existing train state")
 
 
+ADAPTER_HELP = ("the first stage: a bundled name (baseline, cv, hivt, pgp), or your own as "
+                "MODULE:CALLABLE, where CALLABLE(weights_dir) returns a trnet.jobs.FirstStage "
+                "(see docs/adapters.md)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trnet", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -72,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("cache", help="run a frozen first stage once and cache its proposals")
-    p.add_argument("--adapter", default="baseline")
+    p.add_argument("--adapter", default="baseline", help=ADAPTER_HELP)
     p.add_argument("--weights", default=None,
                    help="a weights folder (weights.json, first_stage/); not for --adapter cv")
     p.add_argument("--out", required=True)
@@ -81,7 +86,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_cache)
 
     p = sub.add_parser("eval", help="first stage vs refined metrics")
-    p.add_argument("--adapter", default=None)
+    p.add_argument("--adapter", default=None,
+                   help=ADAPTER_HELP + "; default: the one in DIR/weights.json")
     p.add_argument("--weights", default=None)
     p.add_argument("--cache", default=None)
     p.add_argument("--head", default=None,
@@ -201,6 +207,12 @@ def _first_stage(args: argparse.Namespace):  # type: ignore[no-untyped-def]
         past, future = args.past or 20, args.future or 30
         return ({"adapter": "cv", "past": past, "future": future},
                 jobs.cv_first_stage(None, past=past, future=future))
+    if args.adapter and ":" in args.adapter:  # your own first stage: MODULE:CALLABLE
+        info = jobs.read_weights_info(args.weights) if args.weights and \
+            (Path(args.weights) / jobs.WEIGHTS_JSON).is_file() else {}
+        past, future = args.past or info.get("past", 20), args.future or info.get("future", 30)
+        return ({**info, "adapter": args.adapter, "past": past, "future": future},
+                jobs.load_first_stage(args.adapter, args.weights))
     if not args.weights:
         raise ValueError(f"--adapter {args.adapter or 'baseline'}: --weights DIR is required "
                          "(only --adapter cv needs none)")
@@ -242,9 +254,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         head = TRNet.from_pretrained(args.head)
         result = jobs.evaluate_cache(head, cache, convention=args.convention, ks=ks)
     else:
-        if not args.data or not (args.weights or args.adapter == "cv"):
-            raise ValueError("trnet eval: expected --weights DIR --data SPEC, --adapter cv "
-                             "--data SPEC [--head DIR], or --cache CACHE --head DIR")
+        own = bool(args.adapter) and (args.adapter == "cv" or ":" in args.adapter)
+        if not args.data or not (args.weights or own):
+            raise ValueError("trnet eval: expected --weights DIR --data SPEC, --adapter cv (or "
+                             "MODULE:CALLABLE) --data SPEC [--head DIR], or --cache CACHE --head "
+                             "DIR")
         info, first = _first_stage(args)
         scenes = load_split(args, info.get("past", 20), info.get("future", 30))
         if info.get("adapter") == "cv":  # the floor rolls out at the scenes' own rate

@@ -73,9 +73,26 @@ FIRST_STAGES = {
 }
 
 
-def load_first_stage(name: str, directory: str | Path) -> FirstStage:
+def load_first_stage(name: str, directory: str | Path | None) -> FirstStage:
+    """A first stage by name: a bundled one (:data:`FIRST_STAGES`), or your own as an import
+    path ``"package.module:function"``, where ``function(directory) -> FirstStage`` builds it
+    from its weights folder (``directory``, ``None`` when no ``--weights`` was given)."""
+    if ":" in name:
+        module, _, fn = name.partition(":")
+        try:
+            loader = getattr(importlib.import_module(module), fn)
+        except (ImportError, AttributeError) as e:
+            raise ImportError(f"--adapter {name}: cannot import {fn!r} from {module!r} ({e}); "
+                              "expected MODULE:CALLABLE with CALLABLE(weights_dir) -> "
+                              "trnet.jobs.FirstStage") from e
+        first = loader(directory)
+        if not isinstance(first, FirstStage):
+            raise TypeError(f"--adapter {name}: expected {fn}(weights_dir) to return a "
+                            f"trnet.jobs.FirstStage, got {type(first).__name__}")
+        return first
     if name not in FIRST_STAGES:
-        raise ValueError(f"--adapter: expected one of {sorted(FIRST_STAGES)}, got {name!r}")
+        raise ValueError(f"--adapter: expected one of {sorted(FIRST_STAGES)} or MODULE:CALLABLE, "
+                         f"got {name!r}")
     module, fn = FIRST_STAGES[name]
     try:
         loader = getattr(importlib.import_module(module), fn)

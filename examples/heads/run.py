@@ -21,8 +21,10 @@ from pathlib import Path
 
 import torch
 
-from trnet import TRNet, jobs
+from trnet import jobs
 from trnet.cache import ProposalCache
+from trnet.heads import load_head
+from trnet.smartrefine import SmartRefineConfig
 from trnet.train import TrainConfig
 
 BOTH = {"use_tqsa": True, "use_pia": True}
@@ -35,6 +37,7 @@ VARIANTS: dict[str, dict] = {
     "2stage_narrow": {**BOTH, "num_stages": 2, "tube_radius": "narrow"},
     "3stage": {**BOTH, "num_stages": 3},
     "3stage_narrow": {**BOTH, "num_stages": 3, "tube_radius": "narrow"},
+    "smartrefine": {},  # the peer (trnet.smartrefine), its released settings
 }
 
 
@@ -81,15 +84,20 @@ def main() -> None:
     heads = {}
     for name in filter(None, args.variants.split(",")):
         out = work / name
-        cfg = jobs.head_config_for(cache, **variant_config(cache, name, args.score_head,
-                                                           args.radius, extra))
+        if name == "smartrefine":
+            i = cache.index
+            cfg = SmartRefineConfig(feature_dim=i["feature_dim"], num_modes=i["num_modes"],
+                                    horizon=i["horizon"])
+        else:
+            cfg = jobs.head_config_for(cache, **variant_config(cache, name, args.score_head,
+                                                               args.radius, extra))
         if not (out / "trnet" / "trnet.safetensors").is_file():
             t0 = time.time()
             jobs.train_head(cache, out, cfg, TrainConfig(epochs=args.epochs,
                                                          batch_size=args.batch_size),
                             indices=train, progress=False, convention=args.convention, k=ks[0])
             results["train_seconds"][name] = time.time() - t0
-        heads[name] = TRNet.from_pretrained(out / "trnet")
+        heads[name] = load_head(out / "trnet")
         sel = json.loads((out / "trnet" / "selection.json").read_text())
         results.setdefault("selection", {})[name] = {
             "kept_epoch": sel["kept_epoch"],
@@ -102,9 +110,11 @@ def main() -> None:
                                                       pairs=pairs)
     results["heads"] = per_head
     results["params"] = {n: sum(p.numel() for p in h.parameters()) for n, h in heads.items()}
-    t0 = time.time()
-    jobs.cache_metrics(heads, cache, held, args.convention, ks)
-    results["eval_seconds_all_heads"] = time.time() - t0
+    results["heldout_seconds"] = {}  # inference over the held-out scenes, one head at a time
+    for name, h in heads.items():
+        t0 = time.time()
+        jobs.cache_metrics({name: h}, cache, held, args.convention, ks)
+        results["heldout_seconds"][name] = time.time() - t0
     work.mkdir(parents=True, exist_ok=True)
     results_path.write_text(json.dumps(results, indent=2) + "\n")
     table = format_markdown(results, ks[0])
