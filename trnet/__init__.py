@@ -5,7 +5,7 @@
     refined = model(batch)                                 # -> Refined
 """
 
-__version__ = "0.1.0"
+from trnet._version import __version__
 
 from trnet.adapter import Adapter, CallableAdapter, HookAdapter
 from trnet.config import TRNetConfig

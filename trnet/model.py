@@ -27,6 +27,7 @@ import torch.nn.functional as Fn
 from einops import rearrange
 from torch import Tensor, nn
 
+from trnet.checkpoint import WEIGHTS_NAME, load_strict, read_head, save_head
 from trnet.config import TRNetConfig
 from trnet.ops import _tube_mask_grouped, edge_attention, group_mask_targets
 from trnet.types import Proposals, Refined, SceneContext
@@ -421,18 +422,19 @@ class TRNet(nn.Module):
         return TwoStage.build(predictor, adapter=adapter, config=config, freeze=freeze,
                               example_batch=example_batch)
 
-    def save_pretrained(self, directory: str | Path) -> Path:
-        """Write ``trnet.safetensors`` and ``trnet_config.json`` (atomically) into ``directory``."""
-        from trnet.checkpoint import save_head
-
-        return save_head(self, directory)
+    def save_pretrained(self, directory: str | Path, provenance: dict | None = None) -> Path:
+        """Write ``trnet.safetensors`` and ``trnet_config.json`` into ``directory`` (see
+        :mod:`trnet.checkpoint`); ``provenance`` records what the head was trained on."""
+        return save_head(self, directory, provenance=provenance)
 
     @classmethod
     def from_pretrained(cls, directory: str | Path, map_location: str = "cpu") -> TRNet:
-        """Load a head written by :meth:`save_pretrained`, strictly."""
-        from trnet.checkpoint import load_head
-
-        return load_head(directory, map_location=map_location)
+        """Load a head written by :meth:`save_pretrained`, strictly: its content hash, its two
+        configs and its keys are checked (:func:`trnet.checkpoint.read_head`)."""
+        files = read_head(directory, map_location=map_location)
+        model = cls(files.config)
+        load_strict(model, upgrade_state_dict(files.state), str(Path(directory) / WEIGHTS_NAME))
+        return model.to(map_location)
 
     # --- internals ---------------------------------------------------------------------------
     def _check_sizes(self, p: Proposals) -> None:
