@@ -2,7 +2,8 @@
 
 Layout of a cache folder::
 
-    index.json              sizes, shard list, scene ids, the first stage that made it
+    index.json              sizes, scene ids, the first stage that made it (``meta``), its
+                            provenance, and each shard with its size and sha256
     shard-00000.safetensors ragged per-scene tensors, concatenated:
         trajectories [sum N, M, F, 2]   scores [sum N, M]   features [sum N, M, D]
         origins [sum N, 2]   headings [sum N]   target [sum N] (uint8)
@@ -13,25 +14,39 @@ Layout of a cache folder::
 Everything is in the batch frame of :mod:`trnet.data.batch` (each scene translated by its first
 target's current position). Reading uses ``safe_open``: tensors are memory-mapped and only the
 slices of the requested scenes are materialised.
+
+Whole or not at all: a build writes into a fresh temporary folder and swaps it into place when
+complete (:func:`trnet.atomic.building_dir`), so a build killed at any point leaves the old
+cache (or none). Opening a cache checks every shard's size; the first read of a shard checks its
+sha256 (:mod:`trnet.shards`); a partial or mixed folder is refused with a
+:class:`~trnet.errors.DataError` naming it. Caches of the first format
+(``trnet-proposal-cache-v1``, no sizes or hashes) still open, unchecked, with a warning.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
+import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import torch
-from safetensors import safe_open
+from safetensors import SafetensorError, safe_open
 from torch import Tensor
 
-from trnet.checkpoint import atomic_write_text, save_tensors
+from trnet import shards as sh
+from trnet.atomic import atomic_write_text, building_dir
+from trnet.checkpoint import save_tensors
+from trnet.errors import DataError
+from trnet.provenance import cache_provenance
 from trnet.types import Proposals, SceneContext
 
 INDEX = "index.json"
-FORMAT = "trnet-proposal-cache-v1"
+FORMAT = "trnet-proposal-cache-v2"
+LEGACY_FORMATS = ("trnet-proposal-cache-v1",)
 
 
 @dataclass(frozen=True)
@@ -47,10 +62,23 @@ class CachedBatch:
 
 def write_cache(batches: Iterable[tuple[Proposals, SceneContext, Tensor, Tensor, list[str]]],
                 directory: str | Path, meta: dict[str, Any] | None = None,
-                scenes_per_shard: int = 512) -> Path:
-    """Write ``(proposals, scene, future, future_mask, scene_ids)`` batches to ``directory``."""
+                scenes_per_shard: int = 512, provenance: dict[str, Any] | None = None) -> Path:
+    """Write ``(proposals, scene, future, future_mask, scene_ids)`` batches to ``directory``,
+    replacing a cache already there only once the new one is complete.
+
+    ``provenance`` defaults to :func:`trnet.provenance.cache_provenance` of ``meta``.
+    """
     directory = Path(directory)
-    directory.mkdir(parents=True, exist_ok=True)
+    with building_dir(directory, sh.is_own_entry) as tmp:
+        _write_cache_into(batches, tmp, meta or {}, scenes_per_shard,
+                          provenance if provenance is not None else cache_provenance(meta))
+    return directory
+
+
+def _write_cache_into(batches: Iterable[tuple[Proposals, SceneContext, Tensor, Tensor,
+                                              list[str]]],
+                      directory: Path, meta: dict[str, Any], scenes_per_shard: int,
+                      provenance: dict[str, Any]) -> None:
     shards: list[dict] = []
     ids: list[str] = []
     buf: dict[str, list[Tensor]] = {}
@@ -64,9 +92,9 @@ def write_cache(batches: Iterable[tuple[Proposals, SceneContext, Tensor, Tensor,
         points = torch.tensor([0] + [c[1] for c in counts]).cumsum(0)
         tensors = {k: torch.cat(v) for k, v in buf.items()}
         tensors["agent_offsets"], tensors["point_offsets"] = agents, points
-        name = f"shard-{len(shards):05d}.safetensors"
-        save_tensors(directory / name, tensors, metadata={"format": FORMAT})
-        shards.append({"file": name, "scenes": len(counts)})
+        path = save_tensors(directory / sh.shard_name(len(shards)), tensors,
+                            metadata={"format": FORMAT})
+        shards.append({**sh.describe(path), "scenes": len(counts)})
         buf.clear()
         counts.clear()
 
@@ -92,9 +120,8 @@ def write_cache(batches: Iterable[tuple[Proposals, SceneContext, Tensor, Tensor,
                 flush()
     flush()
     index = {"format": FORMAT, **sizes, "num_scenes": len(ids), "shards": shards,
-             "scene_ids": ids, "meta": meta or {}}
+             "scene_ids": ids, "meta": meta, "provenance": provenance}
     atomic_write_text(directory / INDEX, json.dumps(index, indent=1) + "\n")
-    return directory
 
 
 class ProposalCache:
@@ -107,19 +134,56 @@ class ProposalCache:
         if not path.is_file():
             raise FileNotFoundError(f"{path}: not a trnet proposal cache (no {INDEX}); write one "
                                     "with `trnet cache`")
-        self.index = json.loads(path.read_text())
-        if self.index.get("format") != FORMAT:
-            raise ValueError(f"{path}: expected format {FORMAT!r}, got "
-                             f"{self.index.get('format')!r}")
+        self.index = index = sh.read_index(path, "a trnet proposal cache")
+        fmt = index.get("format")
+        if fmt not in (FORMAT, *LEGACY_FORMATS):
+            raise DataError(f"{path}: expected format {FORMAT!r}, got {fmt!r}", path=path)
+        self.checked = fmt == FORMAT
+        shard_list = sh.need(index, "shards", list, path)
+        ids = sh.need(index, "scene_ids", list, path)
+        for key in ("num_modes", "horizon", "feature_dim"):
+            if shard_list:
+                sh.need(index, key, int, path)
+        if not self.checked:
+            warnings.warn(f"{self.directory}: a {fmt} cache records no shard sizes or hashes, "
+                          f"so a partial or mixed folder cannot be detected; rebuild it with "
+                          f"`trnet cache`", UserWarning, stacklevel=2)
         self._handles: dict[int, Any] = {}
         self._offsets: dict[int, tuple[Tensor, Tensor]] = {}
         self._where: list[tuple[int, int]] = []
-        for s, shard in enumerate(self.index["shards"]):
-            self._where += [(s, i) for i in range(shard["scenes"])]
+        for s, shard in enumerate(shard_list):
+            if self.checked:
+                sh.check_entry(self.directory, shard, path, hash=False)
+            n = shard.get("scenes") if isinstance(shard, dict) else None
+            if not isinstance(n, int) or n < 0:
+                raise DataError(f"{path}: shards[{s}]['scenes']: expected a count >= 0, got "
+                                f"{n!r}", path=path)
+            self._where += [(s, i) for i in range(n)]
+        if len(ids) != len(self._where) or index.get("num_scenes", len(ids)) != len(ids):
+            raise DataError(f"{path}: expected as many scene ids ({len(ids)}) as scenes in the "
+                            f"shards ({len(self._where)}) and num_scenes "
+                            f"({index.get('num_scenes')})", path=path)
 
     @property
     def meta(self) -> dict[str, Any]:
         return self.index.get("meta", {})
+
+    @property
+    def provenance(self) -> dict[str, Any]:
+        """What made this cache (:func:`trnet.provenance.cache_provenance`); empty for a v1
+        cache."""
+        return dict(self.index.get("provenance") or {})
+
+    @property
+    def fingerprint(self) -> str | None:
+        """A sha256 over the shards' hashes and the scene ids: equal for two caches with the same
+        content, different otherwise (pass it to :func:`trnet.train.fit` as
+        ``data_fingerprint``). ``None`` for a v1 cache, which records no hashes."""
+        if not self.checked:
+            return None
+        doc = {"shards": [s["sha256"] for s in self.index["shards"]],
+               "scene_ids": self.index["scene_ids"]}
+        return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
 
     @property
     def scene_ids(self) -> list[str]:
@@ -130,9 +194,18 @@ class ProposalCache:
 
     def _shard(self, s: int):  # type: ignore[no-untyped-def]
         if s not in self._handles:
-            f = safe_open(str(self.directory / self.index["shards"][s]["file"]), framework="pt")
+            entry = self.index["shards"][s]
+            path = self.directory / entry["file"]
+            if self.checked:
+                sh.check_entry(self.directory, entry, self.directory / INDEX, hash=True)
+            try:
+                f = safe_open(str(path), framework="pt")
+                offsets = (f.get_tensor("agent_offsets"), f.get_tensor("point_offsets"))
+            except (SafetensorError, OSError) as e:
+                raise DataError(f"{path}: expected a cache shard, got an unreadable file ({e})",
+                                path=path, reason="unreadable") from None
             self._handles[s] = f
-            self._offsets[s] = (f.get_tensor("agent_offsets"), f.get_tensor("point_offsets"))
+            self._offsets[s] = offsets
         return self._handles[s]
 
     def __getitem__(self, i: int) -> dict[str, Tensor]:

@@ -28,7 +28,9 @@ import torch
 import torch.distributed as dist
 from torch import nn
 
-from trnet.checkpoint import atomic_write_text, load_tensors, read_metadata, save_tensors
+from trnet.atomic import atomic_write_text
+from trnet.checkpoint import load_strict, load_tensors, read_metadata, save_tensors
+from trnet.errors import ResumeError
 from trnet.progress import progress_bar
 
 STATE_NAME = "train_state.safetensors"
@@ -133,8 +135,6 @@ def save_train_state(path: Path, model: nn.Module, optimizer: torch.optim.Optimi
 
 def load_train_state(path: Path, model: nn.Module, optimizer: torch.optim.Optimizer,
                      scheduler: Any) -> dict:
-    from trnet.checkpoint import load_strict
-
     tensors = load_tensors(path)
     meta = json.loads(read_metadata(path)["state"])
     load_strict(model, {k[6:]: v for k, v in tensors.items() if k.startswith("model.")},
@@ -163,6 +163,48 @@ def _jsonable(d: Any) -> Any:
 
 
 # --------------------------------------------------------------------------------------------
+# Resume only the same run
+# --------------------------------------------------------------------------------------------
+# Settings that do not change what is trained.
+NOT_COMPARED = ("log_every",)
+
+
+def resume_differences(extra: dict, cfg: TrainConfig, data_fingerprint: str | None,
+                       allow_extend: bool = False) -> list[str]:
+    """What differs between the run recorded in a train state's ``extra`` and this one, as
+    readable lines (empty: the same run). With ``allow_extend`` a larger ``epochs`` is not a
+    difference. A state that recorded no data fingerprint cannot be compared on the data."""
+    out = []
+    recorded = extra.get("train_config")
+    if isinstance(recorded, dict):
+        now = asdict(cfg)
+        for k in sorted(set(recorded) | set(now)):
+            if k in NOT_COMPARED or recorded.get(k) == now.get(k):
+                continue
+            if k == "epochs" and allow_extend and now[k] > recorded.get(k, now[k]):
+                continue
+            out.append(f"{k}: {recorded.get(k)!r} recorded, {now.get(k)!r} now")
+    fp = extra.get("data_fingerprint")
+    if fp is not None and fp != data_fingerprint:
+        out.append(f"data fingerprint: {fp} recorded, {data_fingerprint} now (other data)")
+    return out
+
+
+def _check_resume(state_path: Path, extra: dict, cfg: TrainConfig, data_fingerprint: str | None,
+                  allow_extend: bool) -> None:
+    diff = resume_differences(extra, cfg, data_fingerprint, allow_extend)
+    if diff:
+        raise ResumeError(
+            f"{state_path}: the train state there belongs to another run; it differs in: "
+            + "; ".join(diff) + ". To start over, pass --no-resume (fit(resume=False)) or choose "
+            "another --out; to train the same run for more epochs on purpose, change only "
+            "--epochs and pass --extend (fit(allow_extend=True))")
+    if extra.get("data_fingerprint") is None and data_fingerprint is not None:
+        print(f"warning: {state_path} records no data fingerprint (written before trnet "
+              f"recorded one): resuming without checking that the data is the same", flush=True)
+
+
+# --------------------------------------------------------------------------------------------
 # The loop
 # --------------------------------------------------------------------------------------------
 def fit(module: nn.Module, loss_fn: Callable[[nn.Module, Any], dict],
@@ -170,11 +212,18 @@ def fit(module: nn.Module, loss_fn: Callable[[nn.Module, Any], dict],
         out_dir: str | Path, cfg: TrainConfig, params: Iterable[nn.Parameter] | None = None,
         on_epoch_end: Callable[[int, nn.Module], dict] | None = None,
         resume: bool = True, progress: bool = True, count: Callable[[Any], int] | None = None,
-        stop_after_epochs: int | None = None) -> TrainResult:
+        stop_after_epochs: int | None = None, data_fingerprint: str | None = None,
+        allow_extend: bool = False) -> TrainResult:
     """Train ``module``; write ``out_dir/train_state.safetensors`` and ``out_dir/log/epoch-*.json``
-    each epoch. With ``resume`` an existing state is loaded and training continues from the next
-    epoch. ``on_epoch_end(epoch, module)`` may return extra numbers (validation metrics) for the
-    log. ``stop_after_epochs`` stops early (for tests of resumption)."""
+    each epoch. ``on_epoch_end(epoch, module)`` may return extra numbers (validation metrics) for
+    the log. ``stop_after_epochs`` stops early (for tests of resumption).
+
+    Resume: with ``resume`` an existing state is loaded and training continues from the next
+    epoch, but only if it is the same run: the state records ``cfg`` and ``data_fingerprint``
+    (a string naming the data, e.g. :attr:`trnet.cache.ProposalCache.fingerprint`; ``None``
+    records none), and any difference raises :class:`~trnet.errors.ResumeError` listing it.
+    ``allow_extend=True`` accepts a larger ``cfg.epochs`` (the cosine schedule is then
+    recomputed over the new total). ``resume=False`` starts over."""
     out = Path(out_dir)
     rank, world = dist_info()
     seed_everything(cfg.seed + rank)
@@ -187,6 +236,8 @@ def fit(module: nn.Module, loss_fn: Callable[[nn.Module, Any], dict],
     state_path = out / STATE_NAME
     history: list[dict] = []
     if resume and state_path.is_file():
+        extra = json.loads(read_metadata(state_path)["state"]).get("extra", {})
+        _check_resume(state_path, extra, cfg, data_fingerprint, allow_extend)
         meta = load_train_state(state_path, module, opt, sched)
         start_epoch, step = meta["epoch"] + 1, meta["step"]
         if rank == 0:
@@ -233,7 +284,8 @@ def fit(module: nn.Module, loss_fn: Callable[[nn.Module, Any], dict],
             record.update(on_epoch_end(epoch, module))
         if rank == 0:
             save_train_state(state_path, module, opt, sched, epoch, step,
-                             extra={"train_config": asdict(cfg)})
+                             extra={"train_config": asdict(cfg),
+                                    "data_fingerprint": data_fingerprint})
             atomic_write_text(out / "log" / f"epoch-{epoch:03d}.json",
                               json.dumps(record, indent=2) + "\n")
             msg = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"

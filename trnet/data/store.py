@@ -28,25 +28,40 @@ name                          shape / dtype    meaning
 ============================  ===============  =================================================
 
 Arrays are stored in the :class:`~trnet.data.scene.Scene` contract dtypes, so a round trip is
-bit-exact for scenes that follow the contract. ``meta`` must survive ``json`` unchanged (no
-tuples, numpy scalars or NaN); saving checks it. Every file is written to a temporary name and
-moved into place; ``index.json`` is written last, so a folder with an index is complete.
+bit-exact for scenes that follow the contract: ``positions`` and ``map_points`` are float64 in a
+shard where any scene has float64 ones (each scene's own dtype is in the index and restored on
+load), else float32. ``meta`` must survive ``json`` unchanged (no tuples, numpy scalars or NaN);
+saving checks it.
+
+Whole or not at all: the folder is built in a fresh temporary sibling and swapped into place when
+complete (:func:`trnet.atomic.building_dir`); the index lists every shard with its size and
+sha256, and loading checks both, refusing a partial or mixed folder with a
+:class:`~trnet.errors.DataError` that names it. Any unreadable part (index, shard) is a
+``DataError`` naming the file. Stores of version 1 (no sizes or hashes) still load, unchecked,
+with a warning.
 """
 
 from __future__ import annotations
 
 import json
 import os
+import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
-from safetensors.numpy import load_file, save_file
+import safetensors.numpy as stn
+from safetensors import SafetensorError
 
-from trnet.checkpoint import atomic_write
+from trnet import shards as sh
+from trnet import tensorfile
+from trnet.atomic import atomic_write_bytes, atomic_write_text, building_dir
 from trnet.data.scene import Scene, SkipReport
+from trnet.errors import DataError
 
 FORMAT = "trnet-scenes"
-VERSION = 1
+VERSION = 2
+LEGACY_VERSIONS = (1,)
 INDEX = "index.json"
 
 
@@ -63,12 +78,19 @@ def _check_meta(scene: Scene) -> None:
                          f"{type(scene.meta.get(bad)).__name__}")
 
 
+def _float_dtype(arrays: list[Any]) -> type:
+    """float64 where any array is float64 (so that nothing is rounded), else float32."""
+    return np.float64 if any(np.asarray(a).dtype == np.float64 for a in arrays) else np.float32
+
+
 def _shard_arrays(scenes: list[Scene]) -> dict[str, np.ndarray]:
     A = np.array([s.num_agents for s in scenes], np.int64)
     T = np.array([s.num_steps for s in scenes], np.int64)
     K = np.array([len(s.target_indices) for s in scenes], np.int64)
     Q = np.array([len(s.map_polylines) for s in scenes], np.int64)
-    polys = [np.asarray(p, np.float32).reshape(-1, 2) for s in scenes for p in s.map_polylines]
+    fpos = _float_dtype([s.positions for s in scenes])
+    fmap = _float_dtype([p for s in scenes for p in s.map_polylines])
+    polys = [np.asarray(p, fmap).reshape(-1, 2) for s in scenes for p in s.map_polylines]
     P = np.array([len(p) for p in polys], np.int64)
 
     def offsets(n: np.ndarray) -> np.ndarray:
@@ -80,8 +102,8 @@ def _shard_arrays(scenes: list[Scene]) -> dict[str, np.ndarray]:
 
     return {
         "num_agents": A, "num_steps": T, "step_offset": offsets(A * T),
-        "positions": cat([np.asarray(s.positions, np.float32).reshape(-1, 2) for s in scenes],
-                         (0, 2), np.float32),
+        "positions": cat([np.asarray(s.positions, fpos).reshape(-1, 2) for s in scenes],
+                         (0, 2), fpos),
         "headings": cat([np.asarray(s.headings, np.float32).reshape(-1) for s in scenes], (0,),
                         np.float32),
         "valid": cat([np.asarray(s.valid, bool).reshape(-1) for s in scenes], (0,), bool),
@@ -90,22 +112,29 @@ def _shard_arrays(scenes: list[Scene]) -> dict[str, np.ndarray]:
                                for s in scenes], (0,), np.int64),
         "polyline_offset": offsets(Q),
         "point_offset": offsets(P),
-        "map_points": cat(polys, (0, 2), np.float32),
+        "map_points": cat(polys, (0, 2), fmap),
         "map_types": cat([np.asarray(s.map_types, np.int64).reshape(-1) for s in scenes], (0,),
                          np.int64),
     }
 
 
+def _dtype_name(arrays: list[Any]) -> str:
+    return np.dtype(_float_dtype(arrays)).name
+
+
 def save_scenes(scenes: list[Scene], directory: str | os.PathLike, scenes_per_shard: int = 1000,
                 overwrite: bool = False) -> Path:
-    """Write ``scenes`` to ``directory`` (created if needed). Returns the index path."""
+    """Write ``scenes`` to ``directory``, whole or not at all. Returns the index path.
+
+    ``overwrite=True`` replaces an existing dataset, once the new one is complete; a folder
+    holding anything but a dataset's own files is refused rather than replaced.
+    """
     d = Path(directory)
     if scenes_per_shard < 1:
         raise ValueError(f"save_scenes(scenes_per_shard): expected >= 1, got {scenes_per_shard}")
     if (d / INDEX).exists() and not overwrite:
         raise FileExistsError(f"save_scenes: {d / INDEX} exists; pass overwrite=True to replace "
                               f"the dataset")
-    d.mkdir(parents=True, exist_ok=True)
     for s in scenes:
         _check_meta(s)
         if s.positions.ndim != 3 or s.valid.shape != s.positions.shape[:2] \
@@ -117,68 +146,106 @@ def save_scenes(scenes: list[Scene], directory: str | os.PathLike, scenes_per_sh
             raise ValueError(f"save_scenes: scene {s.scene_id!r}: expected {s.num_agents} "
                              f"agent_ids and agent_types, got {len(s.agent_ids)} and "
                              f"{len(s.agent_types)}")
-    shards, entries = [], []
-    for k, start in enumerate(range(0, len(scenes), scenes_per_shard)):
-        chunk = list(scenes[start:start + scenes_per_shard])
-        name = f"shard-{k:05d}.safetensors"
-        arrays = _shard_arrays(chunk)
-        atomic_write(d / name, lambda tmp, a=arrays: save_file(a, tmp, metadata={
-            "format": FORMAT, "version": str(VERSION)}))
-        shards.append(name)
-        for row, s in enumerate(chunk):
-            entries.append({"scene_id": s.scene_id, "shard": k, "row": row,
-                            "agent_ids": [str(a) for a in s.agent_ids],
-                            "agent_types": [str(t) for t in s.agent_types],
-                            "current_index": int(s.current_index), "dt": float(s.dt),
-                            "city": s.city, "meta": s.meta})
-    index = {"format": FORMAT, "version": VERSION, "num_scenes": len(scenes), "shards": shards,
-             "scenes": entries}
-    text = json.dumps(index, allow_nan=False)
-    atomic_write(d / INDEX, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    with building_dir(d, sh.is_own_entry) as tmp:
+        shards, entries = [], []
+        for k, start in enumerate(range(0, len(scenes), scenes_per_shard)):
+            chunk = list(scenes[start:start + scenes_per_shard])
+            raw = tensorfile.dump(stn.save(_shard_arrays(chunk)),
+                                  {"format": FORMAT, "version": str(VERSION)})
+            shards.append(sh.describe(atomic_write_bytes(tmp / sh.shard_name(k), raw)))
+            for row, s in enumerate(chunk):
+                entries.append({"scene_id": s.scene_id, "shard": k, "row": row,
+                                "agent_ids": [str(a) for a in s.agent_ids],
+                                "agent_types": [str(t) for t in s.agent_types],
+                                "current_index": int(s.current_index), "dt": float(s.dt),
+                                "city": s.city, "meta": s.meta,
+                                "positions_dtype": _dtype_name([s.positions]),
+                                "map_dtype": _dtype_name(list(s.map_polylines))})
+        index = {"format": FORMAT, "version": VERSION, "num_scenes": len(scenes),
+                 "shards": shards, "scenes": entries}
+        atomic_write_text(tmp / INDEX, json.dumps(index, allow_nan=False))
     return d / INDEX
 
 
-def load_scenes_dir(directory: str | os.PathLike) -> tuple[list[Scene], SkipReport]:
-    """Read a dataset written by :func:`save_scenes`.
+def _load_shard(d: Path, entry: Any, index_path: Path, checked: bool) -> dict[str, np.ndarray]:
+    if checked:
+        path = sh.check_entry(d, entry, index_path, hash=True)
+    else:
+        if not isinstance(entry, str):
+            raise DataError(f"{index_path}: expected shard file names, got {entry!r:.80}",
+                            path=index_path)
+        path = d / entry
+    try:
+        raw = path.read_bytes()
+        arrays = stn.load(raw)
+    except (SafetensorError, OSError) as e:
+        raise DataError(f"{path}: expected a scene shard, got an unreadable file "
+                        f"({type(e).__name__}: {e})", path=path, reason="unreadable") from None
+    tensorfile.parse(raw, str(path))
+    missing = sorted({"num_agents", "num_steps", "step_offset", "positions", "headings", "valid",
+                      "target_offset", "target_indices", "polyline_offset", "point_offset",
+                      "map_points", "map_types"} - set(arrays))
+    if missing:
+        raise DataError(f"{path}: expected a scene shard, missing the arrays {missing}",
+                        path=path)
+    return arrays
 
-    Returns ``(scenes, report)`` like every reader; nothing is ever skipped here, so the report
-    only counts the scenes (``report.kept``).
+
+def _scene_from(a: dict[str, np.ndarray], e: dict[str, Any]) -> Scene:
+    r = e["row"]
+    A, T = int(a["num_agents"][r]), int(a["num_steps"][r])
+    s0, s1 = a["step_offset"][r], a["step_offset"][r + 1]
+    t0, t1 = a["target_offset"][r], a["target_offset"][r + 1]
+    q0, q1 = a["polyline_offset"][r], a["polyline_offset"][r + 1]
+    po = a["point_offset"]
+    pdt, mdt = e.get("positions_dtype", "float32"), e.get("map_dtype", "float32")
+    return Scene(
+        scene_id=e["scene_id"],
+        positions=a["positions"][s0:s1].reshape(A, T, 2).astype(pdt),
+        headings=a["headings"][s0:s1].reshape(A, T).copy(),
+        valid=a["valid"][s0:s1].reshape(A, T).copy(),
+        agent_ids=list(e["agent_ids"]),
+        agent_types=list(e["agent_types"]),
+        target_indices=a["target_indices"][t0:t1].copy(),
+        current_index=int(e["current_index"]),
+        dt=float(e["dt"]),
+        map_polylines=[a["map_points"][po[j]:po[j + 1]].astype(mdt) for j in range(q0, q1)],
+        map_types=a["map_types"][q0:q1].copy(),
+        city=e["city"],
+        meta=e["meta"],
+    )
+
+
+def load_scenes_dir(directory: str | os.PathLike) -> tuple[list[Scene], SkipReport]:
+    """Read a dataset written by :func:`save_scenes`, checking every shard's size and sha256.
+
+    Returns ``(scenes, report)`` like every reader; nothing is ever skipped here (a damaged
+    folder is refused whole), so the report only counts the scenes (``report.kept``).
     """
     d = Path(directory)
     path = d / INDEX
     if not path.is_file():
         raise FileNotFoundError(f"load_scenes_dir: expected {path} (a folder written by "
                                 f"trnet.data.store.save_scenes)")
-    index = json.loads(path.read_text(encoding="utf-8"))
-    if index.get("format") != FORMAT or index.get("version") != VERSION:
-        raise ValueError(f"load_scenes_dir {path}: expected format {FORMAT!r} version {VERSION}, "
-                         f"got {index.get('format')!r} version {index.get('version')!r}")
-    arrays = [load_file(str(d / name)) for name in index["shards"]]
+    index = sh.read_index(path, "a trnet scene store")
+    version = index.get("version")
+    if index.get("format") != FORMAT or version not in (VERSION, *LEGACY_VERSIONS):
+        raise DataError(f"load_scenes_dir {path}: expected format {FORMAT!r} version {VERSION}, "
+                        f"got {index.get('format')!r} version {version!r}", path=path)
+    checked = version == VERSION
+    if not checked:
+        warnings.warn(f"{d}: a version-{version} scene store records no shard sizes or hashes, "
+                      f"so a partial or mixed folder cannot be detected; re-save it",
+                      UserWarning, stacklevel=2)
+    arrays = [_load_shard(d, e, path, checked) for e in sh.need(index, "shards", list, path)]
     out = []
-    for e in index["scenes"]:
-        a = arrays[e["shard"]]
-        r = e["row"]
-        A, T = int(a["num_agents"][r]), int(a["num_steps"][r])
-        s0, s1 = a["step_offset"][r], a["step_offset"][r + 1]
-        t0, t1 = a["target_offset"][r], a["target_offset"][r + 1]
-        q0, q1 = a["polyline_offset"][r], a["polyline_offset"][r + 1]
-        po = a["point_offset"]
-        out.append(Scene(
-            scene_id=e["scene_id"],
-            positions=a["positions"][s0:s1].reshape(A, T, 2).copy(),
-            headings=a["headings"][s0:s1].reshape(A, T).copy(),
-            valid=a["valid"][s0:s1].reshape(A, T).copy(),
-            agent_ids=list(e["agent_ids"]),
-            agent_types=list(e["agent_types"]),
-            target_indices=a["target_indices"][t0:t1].copy(),
-            current_index=int(e["current_index"]),
-            dt=float(e["dt"]),
-            map_polylines=[a["map_points"][po[j]:po[j + 1]].copy() for j in range(q0, q1)],
-            map_types=a["map_types"][q0:q1].copy(),
-            city=e["city"],
-            meta=e["meta"],
-        ))
+    for i, e in enumerate(sh.need(index, "scenes", list, path)):
+        try:
+            out.append(_scene_from(arrays[e["shard"]], e))
+        except (KeyError, IndexError, TypeError, ValueError) as err:
+            raise DataError(f"{path}: scenes[{i}]: expected an entry matching its shard, got "
+                            f"{type(err).__name__}: {err}", path=path) from None
     if len(out) != index.get("num_scenes", len(out)):
-        raise ValueError(f"load_scenes_dir {path}: expected {index['num_scenes']} scenes, found "
-                         f"{len(out)}")
+        raise DataError(f"load_scenes_dir {path}: expected {index['num_scenes']} scenes, found "
+                        f"{len(out)}", path=path)
     return out, SkipReport(kept=len(out))
