@@ -163,13 +163,13 @@ def test_offsets_recover_source_coordinates() -> None:
         n = len(keep)
         full = torch.cat([b.history[i, :n], b.future[i, :n]], 1) + b.offsets[i]
         mask = torch.cat([b.history_mask[i, :n], b.future_mask[i, :n]], 1)
-        want = torch.from_numpy(src.positions[keep])
+        want = torch.from_numpy(src.positions[keep]).double()  # offsets are float64
         assert torch.equal(mask, torch.from_numpy(src.valid[keep]))
         assert torch.allclose(full[mask], want[mask], atol=2e-3)
         # the first target sits at the origin of the batch frame
         t = int(b.target_mask[i].nonzero()[0])
         assert torch.all(b.origins[i, t] == 0)
-        assert torch.equal(b.offsets[i], torch.from_numpy(src.positions[0, 3]))
+        assert torch.equal(b.offsets[i], torch.from_numpy(src.positions[0, 3]).double())
         # map points translate the same way
         pts = np.concatenate(s.map_polylines)
         got = (b.scene.points[i][b.scene.point_mask[i]] + b.offsets[i]).numpy()

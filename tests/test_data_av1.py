@@ -82,8 +82,8 @@ def test_real_file_matches_a_plain_csv_parse(sid: str) -> None:
     for r in rows:
         a, k = slot[r["TRACK_ID"]], step[float(r["TIMESTAMP"])]
         assert s.valid[a, k]
-        np.testing.assert_array_equal(s.positions[a, k],
-                                      np.float32([float(r["X"]), float(r["Y"])]))
+        np.testing.assert_array_equal(s.positions[a, k],  # float64: nothing rounded
+                                      np.float64([float(r["X"]), float(r["Y"])]))
     # types: AGENT, then AV, then OTHERS
     order = s.meta["object_types"]
     assert order == sorted(order, key=["AGENT", "AV", "OTHERS"].index)

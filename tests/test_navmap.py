@@ -112,8 +112,8 @@ def test_crop_equals_brute_force_and_respects_radius(city_name: str) -> None:
         center = allpts[rng.integers(len(allpts))] + rng.normal(0, 40, 2)
         radius = float(rng.choice([30.0, 150.0]))
         polys, types = city.crop(center, radius)
-        got = np.concatenate(polys) if polys else np.zeros((0, 2), np.float32)
-        inside = allpts[np.linalg.norm(allpts - center, axis=1) <= radius].astype(np.float32)
+        got = np.concatenate(polys) if polys else np.zeros((0, 2))
+        inside = allpts[np.linalg.norm(allpts - center, axis=1) <= radius]  # float64, unrounded
         assert np.all(np.linalg.norm(got - center, axis=1) <= radius + 1e-3)
 
         def rows(a: np.ndarray) -> np.ndarray:

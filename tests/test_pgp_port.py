@@ -108,7 +108,7 @@ def test_checkpoint_that_needs_pickled_code_is_refused(tmp_path):
     with pytest.raises(ValueError, match="weights_only"):
         load_official_checkpoint(path)
     torch.save({"epoch": 1}, tmp_path / "none.tar")
-    with pytest.raises(TypeError, match="model_state_dict"):
+    with pytest.raises(ValueError, match="none.tar.*model_state_dict"):  # a CheckpointError
         load_official_checkpoint(tmp_path / "none.tar")
 
 

@@ -47,6 +47,8 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trnet", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of an error (also accepted after the command)")
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("demo", help="refine the bundled simulated scenes and draw a picture")
@@ -114,10 +116,20 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    """Run one command. Any error trnet raises on purpose (:class:`trnet.errors.TrnetError`, and
+    the ``ValueError`` / ``FileNotFoundError`` / ``ImportError`` of bad arguments) is printed as
+    one line, ``trnet CMD: error: ...``, with exit status 2; ``--debug`` re-raises it with its
+    traceback."""
+    from trnet.errors import TrnetError
+
+    args_in = list(sys.argv[1:] if argv is None else argv)
+    debug = "--debug" in args_in
+    args = build_parser().parse_args([a for a in args_in if a != "--debug"])
     try:
         return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError, ImportError) as e:
+    except (TrnetError, ValueError, FileNotFoundError, ImportError) as e:
+        if debug:
+            raise
         print(f"trnet {args.command}: error: {e}", file=sys.stderr)
         return 2
 

@@ -79,21 +79,36 @@ def reason_of(err: BaseException) -> str:
     return "unreadable"
 
 
+# What parsing code raises on content of an unexpected layout (a list where a dict should be).
+CONTENT_ERRORS: tuple[type[BaseException], ...] = (
+    KeyError, TypeError, AttributeError, IndexError, ValueError, ZeroDivisionError,
+)
+
+
 @contextmanager
-def reading(path: str | PathLike, what: str,
-            error: type[DataError] = DataError) -> Iterator[None]:
+def reading(path: str | PathLike, what: str, error: type[DataError] = DataError,
+            content: bool = False, files: bool = True) -> Iterator[None]:
     """Re-raise the low-level errors of reading ``path`` as ``error`` naming the file::
 
         with reading(path, "an Argoverse 1 CSV", AV1FormatError):
             text = gzip.decompress(raw)
 
-    A :class:`TrnetError` passes through unchanged.
+    With ``content`` also the errors of parsing unexpected content (:data:`CONTENT_ERRORS`);
+    with ``files=False`` not the low-level ones (the block opens other files, a map, whose
+    errors are their own). A :class:`TrnetError` passes through unchanged.
     """
     try:
         yield
     except TrnetError:
         raise
     except LOW_LEVEL_ERRORS as e:
-        detail = str(e) or type(e).__name__
+        if not files:
+            raise
         raise error(f"{path}: expected {what}, got an unreadable file ({type(e).__name__}: "
-                    f"{detail})", path=path, reason=reason_of(e)) from e
+                    f"{str(e) or type(e).__name__})", path=path, reason=reason_of(e)) from e
+    except CONTENT_ERRORS as e:
+        if not content:
+            raise
+        raise error(f"{path}: expected {what}, got content of another layout "
+                    f"({type(e).__name__}: {str(e)[:200] or type(e).__name__})",
+                    path=path) from e

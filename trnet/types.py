@@ -17,6 +17,7 @@ import torch
 from torch import Tensor
 
 SCORE_SUM_TOLERANCE = 1e-3
+FLOAT_DTYPES = (torch.float32, torch.float64)  # what Proposals and SceneContext may hold
 
 
 def _fail(name: str, expected: str, actual: object, hint: str = "") -> None:
@@ -119,8 +120,13 @@ class Proposals:
         return int(self.features.shape[-1])
 
     # --- checks ------------------------------------------------------------------------------
-    def validate(self) -> Proposals:
-        """Raise ``ValueError`` naming the field, the expected and the actual value."""
+    def validate(self, dtype: torch.dtype | None = None) -> Proposals:
+        """Raise ``ValueError`` naming the field, the expected and the actual value.
+
+        Dtype rule: the float fields are all float32 or all float64 (half precision, float16 or
+        bfloat16, is refused: cast with ``.float()``); with ``dtype`` (a model's parameter
+        dtype) they must be exactly that. Nothing is cast silently.
+        """
         _check_shape("Proposals.trajectories", self.trajectories, [None, None, None, None, 2],
                      "float")
         B, N, M, F, _ = self.trajectories.shape
@@ -130,6 +136,7 @@ class Proposals:
         _check_shape("Proposals.headings", self.headings, [B, N], "float")
         _check_shape("Proposals.agent_mask", self.agent_mask, [B, N], "bool")
         _check_shape("Proposals.target_mask", self.target_mask, [B, N], "bool")
+        self._check_dtypes(dtype)
         assert self.agent_mask is not None and self.target_mask is not None
         if M < 1 or F < 1:
             _fail("Proposals.trajectories", "at least one mode and one future step",
@@ -155,6 +162,19 @@ class Proposals:
                       f"a row off by {err:.4g}",
                       "pass probabilities, not logits: apply softmax over the M modes")
         return self
+
+    def _check_dtypes(self, dtype: torch.dtype | None) -> None:
+        want = self.trajectories.dtype if dtype is None else dtype
+        for name in ("trajectories", "scores", "features", "origins", "headings"):
+            got = getattr(self, name).dtype
+            if got not in FLOAT_DTYPES:
+                _fail(f"Proposals.{name}", "float32 or float64", got,
+                      "half precision is not supported: cast with .float()")
+            if got != want:
+                why = ("the dtype of the model's parameters" if dtype is not None
+                       else "the dtype of Proposals.trajectories")
+                _fail(f"Proposals.{name}", f"{want} ({why})", got,
+                      "cast every field with .to(dtype), or the model with .double()/.float()")
 
     # --- conversions -------------------------------------------------------------------------
     def to(self, device: torch.device | str) -> Proposals:
@@ -226,11 +246,22 @@ class SceneContext:
         point_types: ``[B,L]`` long, an attribute index in ``[0, num_point_types)``
             (see :mod:`trnet.point_types`).
         point_mask: ``[B,L]`` bool, valid points; a scene with no map has no valid point.
+
+    Padded points (``point_mask`` False) are set to zero on construction, so whatever a caller
+    leaves there (a NaN, say) never reaches a computation; their ``point_types`` are left as
+    they are, and are never read.
     """
 
     points: Tensor
     point_types: Tensor
     point_mask: Tensor
+
+    def __post_init__(self) -> None:
+        p, m = self.points, self.point_mask
+        if (isinstance(p, Tensor) and isinstance(m, Tensor) and m.dtype == torch.bool
+                and p.dim() == 3 and tuple(m.shape) == tuple(p.shape[:2])
+                and not bool(m.all())):
+            object.__setattr__(self, "points", p.masked_fill(~m[..., None], 0.0))
 
     @property
     def num_points(self) -> int:

@@ -20,6 +20,7 @@ import torch
 from torch import Tensor
 from trnet.adapters.hivt.model import HiVT, HiVTConfig
 
+from trnet import errors
 from trnet.checkpoint import atomic_write
 
 CONFIG_KEY = "hivt_config"
@@ -27,8 +28,9 @@ FORMAT = "trnet.hivt/1"
 _PREFIXES = ("model.", "module.", "net.")
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be read safely or does not hold a HiVT state dict."""
+class CheckpointError(errors.CheckpointError):
+    """A checkpoint that cannot be read safely or does not hold a HiVT state dict (a
+    :class:`trnet.errors.DataError` naming the file)."""
 
 
 # --- official Lightning checkpoints ----------------------------------------------------------
@@ -74,7 +76,9 @@ def _safe_torch_load(path: Path, trusted_globals: Sequence[Any]) -> Any:
     except Exception as err:  # noqa: BLE001 - re-raised with the file's name and needs
         needs = _unsafe_globals(path, err)
         if needs is None:
-            raise CheckpointError(f"{path}: cannot be read as a torch checkpoint: {err}") from None
+            raise CheckpointError(f"{path}: cannot be read as a torch checkpoint (truncated or "
+                                  f"corrupt?): {type(err).__name__}: {err}",
+                                  reason="unreadable") from None
         raise CheckpointError(
             f"{path}: needs the pickled globals {needs}, which torch.load(weights_only=True) does "
             "not allow; trnet never runs code from a checkpoint. If you trust the file, pass "
@@ -177,17 +181,24 @@ def load_safetensors(path: str | os.PathLike, device: str | torch.device = "cpu"
         raise FileNotFoundError(f"{path}: no such weights file")
     sidecar = path.with_suffix(".json")
     if sidecar.is_file():
-        cfg_dict = json.loads(sidecar.read_text())["config"]
+        with errors.reading(sidecar, "the JSON config of HiVT weights", CheckpointError,
+                            content=True):
+            cfg_dict = json.loads(sidecar.read_bytes().decode("utf-8"))["config"]
     else:
-        with safe_open(str(path), framework="pt") as f:
-            meta = f.metadata() or {}
+        with errors.reading(path, "a HiVT safetensors file", CheckpointError):
+            with safe_open(str(path), framework="pt") as f:
+                meta = f.metadata() or {}
         if CONFIG_KEY not in meta:
             raise CheckpointError(f"{path}: no {sidecar.name} beside it and no {CONFIG_KEY!r} "
                                   "in its metadata, so the HiVT configuration is unknown")
-        cfg_dict = json.loads(meta[CONFIG_KEY])
-    model = HiVT(HiVTConfig.from_dict(cfg_dict))
+        with errors.reading(path, f"JSON in the metadata {CONFIG_KEY!r}", CheckpointError):
+            cfg_dict = json.loads(meta[CONFIG_KEY])
+    with errors.reading(path, "a HiVT config", CheckpointError, content=True):
+        model = HiVT(HiVTConfig.from_dict(cfg_dict))
+    with errors.reading(path, "a HiVT safetensors file", CheckpointError):
+        state = load_file(str(path), device=str(device))
     try:
-        model.load_state_dict(load_file(str(path), device=str(device)), strict=True)
+        model.load_state_dict(state, strict=True)
     except RuntimeError as err:
         raise CheckpointError(f"{path}: weights do not fit its config {cfg_dict}: {err}") from None
     return model.to(device)

@@ -10,13 +10,13 @@
 
 from __future__ import annotations
 
-import json
 import pickle
 from pathlib import Path
 
 import torch
 
 from trnet.checkpoint import atomic_write_text, load_strict, load_tensors, save_tensors
+from trnet.errors import CheckpointError, reading
 
 from .config import PGPConfig
 from .model import PGP
@@ -35,23 +35,27 @@ def read_official_state_dict(path: str | Path,
     try:
         ckpt = torch.load(path, map_location=map_location, weights_only=True)
     except pickle.UnpicklingError as e:
-        raise ValueError(
+        raise CheckpointError(
             f"{path}: this checkpoint needs more than torch.load(weights_only=True) allows "
             f"(tensors, containers and plain numbers): {str(e).splitlines()[0]}. trnet will not "
             "run its pickled code. If you trust the file, re-save just the weights with "
             "torch.save(torch.load(path, weights_only=False)['model_state_dict'], 'weights.pt') "
-            "and load that.") from None
+            "and load that.", path=path) from None
+    except (RuntimeError, EOFError, OSError, ValueError) as e:
+        raise CheckpointError(f"{path}: cannot be read as a torch checkpoint (truncated or "
+                              f"corrupt?): {type(e).__name__}: {e}", path=path,
+                              reason="unreadable") from None
     if isinstance(ckpt, dict) and "model_state_dict" in ckpt:
         state = ckpt["model_state_dict"]
     elif isinstance(ckpt, dict) and ckpt and all(isinstance(v, torch.Tensor) for v in ckpt.values()):
         state = ckpt
     else:
         keys = sorted(map(str, ckpt))[:8] if isinstance(ckpt, dict) else type(ckpt).__name__
-        raise TypeError(f"{path}: expected an official PGP checkpoint (a dict with "
-                        f"'model_state_dict') or a state dict of tensors, got {keys}")
+        raise CheckpointError(f"{path}: expected an official PGP checkpoint (a dict with "
+                              f"'model_state_dict') or a state dict of tensors, got {keys}")
     if not isinstance(state, dict):
-        raise TypeError(f"{path}: model_state_dict: expected a dict of tensors, got "
-                        f"{type(state).__name__}")
+        raise CheckpointError(f"{path}: model_state_dict: expected a dict of tensors, got "
+                              f"{type(state).__name__}")
     if state and all(k.startswith("module.") for k in state):  # saved from DataParallel
         state = {k[len("module."):]: v for k, v in state.items()}
     return dict(state)
@@ -81,10 +85,9 @@ def load_pgp(directory: str | Path, map_location: str = "cpu") -> PGP:
     if not cfg_path.is_file():
         raise FileNotFoundError(f"{cfg_path}: config not found (expected {CONFIG_NAME} beside "
                                 f"{WEIGHTS_NAME})")
-    try:
-        config = PGPConfig.from_json(cfg_path.read_text())
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{cfg_path}: not valid JSON: {e}") from None
+    with reading(cfg_path, f"{CONFIG_NAME}, the JSON config of a PGP port", CheckpointError,
+                 content=True):
+        config = PGPConfig.from_json(cfg_path.read_bytes().decode("utf-8"))
     model = PGP(config)
     load_strict(model, load_tensors(directory / WEIGHTS_NAME, map_location),
                 str(directory / WEIGHTS_NAME))

@@ -11,10 +11,14 @@
 * An optional navigation map (:class:`trnet.data.navmap.NavMap`) adds the road centrelines
   within ``map_radius`` of the target's current position.
 
-Errors: a malformed file (header, column count, unparsable or non-finite numbers, unknown
-object type, several cities, not exactly one AGENT, a repeated track/timestamp row) raises
-:class:`AV1FormatError` naming the file; a well-formed sequence that cannot serve as a sample
-(wrong number of steps, target missing a needed step) raises :class:`SceneSkipped` with a
+* Positions stay float64 (the city frame's metres, unrounded): windows and batches recentre
+  them in float64 before the cast to float32 (:mod:`trnet.data.batch`).
+
+Errors: a malformed file (unreadable, truncated or corrupt gzip, not UTF-8, header, column
+count, unparsable or non-finite numbers, unknown object type, several cities, not exactly one
+AGENT, a repeated track/timestamp row) raises :class:`AV1FormatError` (a
+:class:`~trnet.errors.DataError`) naming the file; a well-formed sequence that cannot serve as a
+sample (wrong number of steps, target missing a needed step) raises :class:`SceneSkipped` with a
 reason. :func:`read_av1_dir` counts both in a :class:`~trnet.data.scene.SkipReport`.
 """
 
@@ -31,8 +35,10 @@ from pathlib import Path
 import numpy as np
 
 from trnet.data.batch import headings_from_positions
+from trnet.data.files import regular_files
 from trnet.data.navmap import DEFAULT_RADIUS, NavMap
 from trnet.data.scene import Scene, SkipReport
+from trnet.errors import DataError, reading
 
 HEADER = ("TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME")
 OBJECT_TYPES = ("AGENT", "AV", "OTHERS")
@@ -42,7 +48,7 @@ FUTURE = 30
 DT = 0.1
 
 
-class AV1FormatError(ValueError):
+class AV1FormatError(DataError):
     """The file is not a well-formed Argoverse 1 CSV."""
 
 
@@ -69,12 +75,16 @@ def natural_key(name: str) -> tuple:
     return tuple((0, int(p), p) if p.isdigit() else (1, 0, p) for p in parts if p), name
 
 
-def list_av1_files(directory: str | os.PathLike) -> list[Path]:
-    """The ``.csv`` / ``.csv.gz`` files of ``directory``, in natural order of their ids."""
+def list_av1_files(directory: str | os.PathLike, report: SkipReport | None = None) -> list[Path]:
+    """The ``.csv`` / ``.csv.gz`` files of ``directory``, in natural order of their ids.
+
+    Symlink loops and broken links are counted in ``report``; without one they raise
+    :class:`AV1FormatError`."""
     d = Path(directory)
     if not d.is_dir():
         raise FileNotFoundError(f"av1: expected a folder of .csv / .csv.gz files, got {d}")
-    files = [p for p in d.iterdir() if p.is_file() and p.name.endswith((".csv", ".csv.gz"))]
+    files = regular_files(sorted(p for p in d.iterdir() if p.name.endswith((".csv", ".csv.gz"))),
+                          report)
     by_id: dict[str, Path] = {}
     for p in files:
         sid = scene_id_of(p)
@@ -86,10 +96,11 @@ def list_av1_files(directory: str | os.PathLike) -> list[Path]:
 
 
 def _read_text(path: Path) -> str:
-    with open(path, "rb") as fh:
-        raw = fh.read()
-    if raw[:2] == b"\x1f\x8b":
-        raw = gzip.decompress(raw)
+    with reading(path, "an Argoverse 1 CSV (.csv or .csv.gz)", AV1FormatError):
+        with open(path, "rb") as fh:
+            raw = fh.read()
+        if raw[:2] == b"\x1f\x8b":
+            raw = gzip.decompress(raw)
     try:
         return raw.decode("utf-8")
     except UnicodeDecodeError as e:
@@ -145,6 +156,12 @@ def read_av1_file(path: str | os.PathLike, map: NavMap | str | None = None,
         raise ValueError(f"read_av1_file: expected past >= 1, future >= 0 and past + future <= "
                          f"{NUM_STEPS}, got past={past}, future={future}")
     navmap = _resolve_map(map)
+    with reading(path, "an Argoverse 1 CSV", AV1FormatError, content=True, files=False):
+        return _parse(path, navmap, map_radius, past, future)
+
+
+def _parse(path: Path, navmap: NavMap | None, map_radius: float, past: int,
+           future: int) -> Scene:
     lines = _read_text(path).splitlines()
     while lines and not lines[-1].strip():
         lines.pop()
@@ -200,22 +217,22 @@ def read_av1_file(path: str | os.PathLike, map: NavMap | str | None = None,
     if n_agent != 1:
         raise AV1FormatError(f"av1 {path}: column OBJECT_TYPE: expected exactly one AGENT "
                              f"track, got {n_agent}")
-    if len(times) != NUM_STEPS:
-        raise SceneSkipped("num_steps", f"av1 {path}: expected {NUM_STEPS} distinct timestamps, "
-                                        f"got {len(times)}")
-
     # agent order: AGENT, AV, OTHERS; within a type by first appearance
     order = np.argsort(t_rank, kind="stable")
     slot = np.empty(len(tid_u), np.int64)
     slot[order] = np.arange(len(tid_u))
     a = slot[track]
     A = len(tid_u)
-    cell = a * NUM_STEPS + step
+    cell = a * len(times) + step  # duplicates first: they can also lower the timestamp count
     if len(np.unique(cell)) != len(cell):
         _, first, counts = np.unique(cell, return_index=True, return_counts=True)
         i = int(first[np.nonzero(counts > 1)[0][0]])
         raise AV1FormatError(f"av1 {path}: track {tid_s[i]!r} at TIMESTAMP {ts_s[i]}: expected "
-                             f"one row per track and timestamp, got several")
+                             f"one row per track and timestamp, got several", path=path,
+                             reason="duplicate_row")
+    if len(times) != NUM_STEPS:
+        raise SceneSkipped("num_steps", f"av1 {path}: expected {NUM_STEPS} distinct timestamps, "
+                                        f"got {len(times)}")
     positions = np.zeros((A, NUM_STEPS, 2), np.float64)
     valid = np.zeros((A, NUM_STEPS), bool)
     positions[a, step] = xy
@@ -233,14 +250,13 @@ def read_av1_file(path: str | os.PathLike, map: NavMap | str | None = None,
                            f"av1 {path}: AGENT misses {missing_future} of the {future} future "
                            f"steps")
     headings, unknown = headings_from_positions(positions, valid, c)
-    pos32 = positions.astype(np.float32)
     polylines: list[np.ndarray] = []
     map_types = np.zeros(0, np.int64)
     if navmap is not None:
-        polylines, map_types = navmap.crop(pos32[0, c], map_radius, city=city)
+        polylines, map_types = navmap.crop(positions[0, c], map_radius, city=city)
     return Scene(
         scene_id=sid,
-        positions=pos32,
+        positions=positions,
         headings=headings,
         valid=valid,
         agent_ids=[str(tid_u[i]) for i in order],
@@ -275,26 +291,28 @@ def read_av1_dir(directory: str | os.PathLike, map: NavMap | str | None = None,
     """Read every sequence of ``directory`` (natural order of ids), counting what is skipped.
 
     Sequences that cannot be samples (:class:`SceneSkipped`) are always counted in the report
-    under their reason. Malformed files (:class:`AV1FormatError`) raise when ``strict`` (the
-    default), else they are counted under ``"format_error"``.
+    under their reason. Malformed or unreadable files (:class:`AV1FormatError`: bad content,
+    truncated gzip, a symlink loop, ...) raise when ``strict`` (the default), else they are
+    counted under their reason (``"format_error"``, ``"unreadable"``, ``"duplicate_row"``,
+    ``"symlink_loop"``, ...).
 
     Returns:
         ``(scenes, report)``; ``report.names[reason]`` lists the file names.
     """
-    files = list_av1_files(directory)
+    report = SkipReport()
+    files = list_av1_files(directory, None if strict else report)
     if limit is not None:
         files = files[:limit]
     navmap = _resolve_map(map)
     scenes: list[Scene] = []
-    report = SkipReport()
     for f in _progress(files, len(files), progress, "av1"):
         try:
             scenes.append(read_av1_file(f, navmap, map_radius, past, future))
         except SceneSkipped as e:
             report.add(e.reason, f.name)
-        except AV1FormatError:
+        except DataError as e:
             if strict:
                 raise
-            report.add("format_error", f.name)
+            report.add(e.reason, f.name)
     report.kept = len(scenes)
     return scenes, report

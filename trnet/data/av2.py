@@ -21,6 +21,11 @@ Each scenario becomes one :class:`~trnet.data.scene.Scene`:
   segment, a boundary shared by two neighbouring lanes kept once) and pedestrian crossings
   (``CROSSWALK``, the closed crossing polygon), x/y only. Drivable areas are not read.
 
+Positions are float64 (the city frame, unrounded). A scenario with a NaN or infinite position
+or heading, a duplicate (track, timestep) state or a timestep outside the scenario raises
+:class:`AV2FormatError` (a :class:`~trnet.errors.DataError` naming the file); so does an
+unreadable parquet or map.
+
 ``av2`` is imported inside the functions, so ``import trnet.data.av2`` works without it.
 """
 
@@ -32,7 +37,9 @@ from typing import Any
 import numpy as np
 
 from trnet import point_types
+from trnet.data.files import regular_files
 from trnet.data.scene import AGENT_TYPES, Scene, SkipReport
+from trnet.errors import DataError, reading
 from trnet.progress import progress_bar
 
 AV2_STEPS = 110
@@ -54,6 +61,10 @@ TYPE_MAP = {
 assert set(TYPE_MAP.values()) <= set(AGENT_TYPES)
 
 FOCAL_CATEGORY, SCORED_CATEGORY = 3, 2
+
+
+class AV2FormatError(DataError):
+    """A scenario (or its map) that is unreadable or holds values that are not data."""
 
 
 class ScenarioSkipped(ValueError):
@@ -83,14 +94,17 @@ def _value(x: Any) -> Any:
 
 
 def scenario_to_arrays(
-    scenario: Any, num_steps: int | None = None
+    scenario: Any, num_steps: int | None = None, source: str = "scenario"
 ) -> tuple[list[str], list[str], list[int], np.ndarray, np.ndarray, np.ndarray]:
-    """An ``ArgoverseScenario`` -> track ids, raw types, categories, ``[A,T,2]`` positions,
-    ``[A,T]`` headings and ``[A,T]`` validity (``T`` = the scenario's timestamp count)."""
+    """An ``ArgoverseScenario`` -> track ids, raw types, categories, ``[A,T,2]`` float64
+    positions, ``[A,T]`` headings and ``[A,T]`` validity (``T`` = the scenario's timestamp
+    count). Raises :class:`AV2FormatError` (naming ``source``) for a timestep outside
+    ``[0, T)``, a second state at the same (track, timestep), or a NaN/inf position or
+    heading."""
     T = int(num_steps if num_steps is not None else len(scenario.timestamps_ns))
     tracks = list(scenario.tracks)
     A = len(tracks)
-    pos = np.zeros((A, T, 2), np.float32)
+    pos = np.zeros((A, T, 2), np.float64)
     head = np.zeros((A, T), np.float32)
     valid = np.zeros((A, T), bool)
     ids, types, cats = [], [], []
@@ -100,9 +114,18 @@ def scenario_to_arrays(
         cats.append(int(_value(tr.category)))
         for st in tr.object_states:
             t = int(st.timestep)
+            where = f"{source}: track {tr.track_id!r} timestep {t}"
             if not 0 <= t < T:
-                raise ValueError(f"track {tr.track_id}: timestep expected in [0, {T}), got {t}")
-            pos[a, t] = st.position
+                raise AV2FormatError(f"{where}: expected a timestep in [0, {T})", path=source)
+            if valid[a, t]:
+                raise AV2FormatError(f"{where}: expected one state per track and timestep, got "
+                                     f"several", path=source, reason="duplicate_row")
+            xy = np.asarray(st.position, np.float64).reshape(-1)[:2]
+            if not (np.isfinite(xy).all() and np.isfinite(st.heading)):
+                raise AV2FormatError(f"{where}: expected finite position and heading, got "
+                                     f"{xy.tolist()} and {st.heading!r}", path=source,
+                                     reason="non_finite")
+            pos[a, t] = xy
             head[a, t] = st.heading
             valid[a, t] = True
     return ids, types, cats, pos, head, valid
@@ -155,8 +178,9 @@ def read_av2_scenario(
         raise ValueError(f"targets: expected 'focal' or 'scored', got {targets!r}")
     load_scenario, static_map_cls = _require_av2()
     parquet = Path(parquet)
-    scenario = load_scenario(parquet)
-    ids, raw_types, cats, pos, head, valid = scenario_to_arrays(scenario)
+    with reading(parquet, "an Argoverse 2 scenario parquet", AV2FormatError, content=True):
+        scenario = load_scenario(parquet)
+        ids, raw_types, cats, pos, head, valid = scenario_to_arrays(scenario, source=str(parquet))
     T = pos.shape[1]
     if not 0 <= current_index < T:
         raise IndexError(f"current_index: expected in [0, {T}) for {parquet.name}, got "
@@ -181,7 +205,8 @@ def read_av2_scenario(
     polys: list[np.ndarray] = []
     ptypes = np.zeros(0, np.int64)
     if map_json is not None:
-        polys, ptypes = map_polylines(static_map_cls.from_json(Path(map_json)))
+        with reading(map_json, "an Argoverse 2 map JSON", AV2FormatError, content=True):
+            polys, ptypes = map_polylines(static_map_cls.from_json(Path(map_json)))
     unknown = sorted({t for t in raw_types if t not in TYPE_MAP})
     return Scene(
         scene_id=str(scenario.scenario_id),
@@ -220,10 +245,10 @@ def find_map(parquet: Path) -> Path | None:
     return found[0] if len(found) == 1 else None
 
 
-def _scenario_files(directory: Path) -> list[Path]:
+def _scenario_files(directory: Path, report: SkipReport | None) -> list[Path]:
     if directory.is_file():
         return [directory]
-    return sorted(directory.rglob("scenario_*.parquet"))
+    return regular_files(sorted(directory.rglob("scenario_*.parquet")), report, name=str)
 
 
 def read_av2_dir(
@@ -234,6 +259,7 @@ def read_av2_dir(
     require_map: bool = True,
     limit: int | None = None,
     progress: bool = True,
+    strict: bool = False,
 ) -> tuple[list[Scene], SkipReport]:
     """Every ``scenario_*.parquet`` under ``directory`` (sorted by path) as a :class:`Scene`.
 
@@ -243,16 +269,18 @@ def read_av2_dir(
     map could not be parsed), ``no_focal_track`` / ``focal_not_at_current`` (the focal track is
     missing, or has no state at ``current_index``); with ``targets="scored"`` also
     ``scored_track_not_at_current`` (tracks, not files: those scored tracks are not targets).
-    ``current_index`` outside the scenario raises.
+    Files that are not data (:class:`AV2FormatError`) are counted under their reason
+    (``unreadable``, ``format_error``, ``non_finite``, ``duplicate_row``, ``symlink_loop``, ...),
+    or raised with ``strict=True``. ``current_index`` outside the scenario raises.
     """
     _require_av2()
     d = Path(directory)
     if not d.exists():
         raise FileNotFoundError(f"read_av2_dir: {d} does not exist")
-    files = _scenario_files(d)
+    report = SkipReport()
+    files = _scenario_files(d, None if strict else report)
     if limit is not None:
         files = files[:limit]
-    report = SkipReport()
     scenes: list[Scene] = []
     for parquet in progress_bar(files, desc="av2 scenarios", total=len(files),
                                 disable=not progress):
@@ -269,8 +297,10 @@ def read_av2_dir(
         except ScenarioSkipped as e:
             report.add(e.reason, str(parquet))
             continue
-        except (OSError, KeyError, ValueError) as e:
-            report.add("unreadable", f"{parquet} ({type(e).__name__}: {e})")
+        except DataError as e:
+            if strict:
+                raise
+            report.add(e.reason, f"{parquet} ({e})")
             continue
         scenes.append(scene)
     report.kept = len(scenes)

@@ -4,6 +4,10 @@ padded :class:`Batch`.
 The batch frame is the source frame translated by the first target's current position (no
 rotation): ``batch_xy = source_xy - offsets[b]``. Everything in a batch (history, future,
 origins, map points) is in that frame; ``offsets`` recovers the source coordinates.
+
+Precision: source coordinates can be large (city frames, UTM: around 5e6 m, where float32 steps
+are half a metre). Windows keep the scene's own dtype, the translation is done in float64, and
+only the small batch-frame values are cast to float32; ``offsets`` stay float64.
 """
 
 from __future__ import annotations
@@ -102,7 +106,7 @@ def cut_window(scene: Scene, past: int, future: int, current_index: int | None =
     start, stop = c - past + 1, c + future + 1
     lo, hi = max(start, 0), min(stop, T)
     A, W = scene.num_agents, past + future
-    pos = np.zeros((A, W, 2), np.float32)
+    pos = np.zeros((A, W, 2), np.result_type(scene.positions.dtype, np.float32))
     head = np.zeros((A, W), np.float32)
     val = np.zeros((A, W), bool)
     pos[:, lo - start: hi - start] = scene.positions[:, lo:hi]
@@ -133,7 +137,8 @@ def crop_polylines(polylines: Sequence[np.ndarray], types: np.ndarray, center: n
     if not polylines:
         return [], types[:0], ([] if ids is not None else None)
     lens = np.array([len(p) for p in polylines])
-    pts = np.concatenate([np.asarray(p, np.float32).reshape(-1, 2) for p in polylines])
+    dtype = np.result_type(np.float32, *(np.asarray(p).dtype for p in polylines))
+    pts = np.concatenate([np.asarray(p, dtype).reshape(-1, 2) for p in polylines])
     pid = np.repeat(np.arange(len(polylines)), lens)
     d = pts.astype(np.float64) - np.asarray(center, np.float64)
     keep = np.nonzero(np.einsum("ij,ij->i", d, d) <= float(radius) ** 2)[0]
@@ -200,7 +205,7 @@ def collate(scenes: Sequence[Scene], past: int, future: int, max_agents: int | N
         raise ValueError(f"collate(max_agents): expected >= 1 or None, got {max_agents}")
     c = past - 1
     kept_windows: list[Scene] = []
-    offsets = np.zeros((len(scenes), 2), np.float32)
+    offsets = np.zeros((len(scenes), 2), np.float64)
     excl_cur: list[int] = []
     excl_max: list[int] = []
     for b, scene in enumerate(scenes):
@@ -213,7 +218,7 @@ def collate(scenes: Sequence[Scene], past: int, future: int, max_agents: int | N
                 f"collate: scene {scene.scene_id!r} target {w.agent_ids[no_cur[0]]!r} (agent "
                 f"index {no_cur[0]}): expected a valid current step (index "
                 f"{scene.current_index} of the scene), got an unobserved one")
-        off = w.positions[tidx[0], c].copy()
+        off = w.positions[tidx[0], c].astype(np.float64)
         offsets[b] = off
         keep = w.valid[:, c].copy()
         excl_cur.append(int((~keep).sum()))

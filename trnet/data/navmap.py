@@ -15,7 +15,12 @@ How the graph becomes polylines (done once per city and process, then cached):
 3. **Resampling.** Each chain is resampled at uniform arc length: ``ceil(length / spacing)``
    equal steps, so consecutive points are at most ``spacing`` apart along the road (and at least
    ``spacing / 2`` for chains longer than ``spacing``); both chain ends are kept exactly.
-4. **Crop.** :meth:`CityMap.crop` keeps the resampled points within ``radius`` of a centre,
+4. **Bounds.** A map is refused (:class:`NavMapError`, naming the file and the node) when a
+   node id repeats, a node lies outside its city's extent (:data:`CITY_EXTENTS` for MIA and
+   PIT; any other city's nodes must fit in a square of :data:`MAX_CITY_SPAN` metres), or a
+   segment is longer than :data:`MAX_SEGMENT_LENGTH`: so the resampler's work is bounded by
+   ``segments * MAX_SEGMENT_LENGTH / spacing`` points.
+5. **Crop.** :meth:`CityMap.crop` keeps the resampled points within ``radius`` of a centre,
    found through a uniform grid over the points; a chain that leaves and re-enters the disc
    gives several pieces. Every point has type :data:`trnet.point_types.ROAD_CENTERLINE`.
 """
@@ -30,11 +35,23 @@ from pathlib import Path
 
 import numpy as np
 
+from trnet.errors import DataError, reading
 from trnet.point_types import ROAD_CENTERLINE
 
 DEFAULT_SPACING = 2.0  # metres between resampled points
 DEFAULT_RADIUS = 150.0  # metres, crop radius around the target
 GRID_CELL = 50.0  # metres, spatial index cell
+# The longest segment of the real maps is 493 m (PIT; MIA 248 m).
+MAX_SEGMENT_LENGTH = 2000.0  # metres
+# (xmin, ymin, xmax, ymax) of each Argoverse 1 city frame: the real maps' nodes (MIA
+# [-994, 56] .. [1460, 4711], PIT [157, -700] .. [5379, 3219]) with 3 km to spare.
+CITY_EXTENTS = {"MIA": (-4000.0, -3000.0, 4500.0, 7800.0),
+                "PIT": (-2900.0, -3700.0, 8400.0, 6300.0)}
+MAX_CITY_SPAN = 100_000.0  # metres: any other city's nodes fit in a square this wide
+
+
+class NavMapError(DataError):
+    """A navigation map file that is unreadable or not a plausible road graph."""
 
 
 def resample_polyline(points: np.ndarray, spacing: float) -> np.ndarray:
@@ -110,7 +127,7 @@ class CityMap:
 
     def crop(self, center: np.ndarray | tuple[float, float], radius: float = DEFAULT_RADIUS,
              ) -> tuple[list[np.ndarray], np.ndarray]:
-        """The road pieces within ``radius`` of ``center``: ``(polylines [Q_i,2] float32,
+        """The road pieces within ``radius`` of ``center``: ``(polylines [Q_i,2] float64,
         types [K] int64)``, every type :data:`~trnet.point_types.ROAD_CENTERLINE`."""
         cx, cy = float(center[0]), float(center[1])
         if not (math.isfinite(cx) and math.isfinite(cy)):
@@ -137,7 +154,7 @@ class CityMap:
             return empty
         pid = self._pid[keep]
         breaks = np.nonzero((np.diff(keep) != 1) | (np.diff(pid) != 0))[0] + 1
-        polys = [self._points[r].astype(np.float32) for r in np.split(keep, breaks)]
+        polys = [self._points[r] for r in np.split(keep, breaks)]
         return polys, np.full(len(polys), ROAD_CENTERLINE, np.int64)
 
     def __repr__(self) -> str:
@@ -184,38 +201,85 @@ def _chains(n_nodes: int, edges: np.ndarray) -> list[np.ndarray]:
 
 
 def _read_graph(path: Path) -> tuple[np.ndarray, np.ndarray, dict]:
-    with open(path, encoding="utf-8") as fh:
-        data = json.load(fh)
+    with reading(path, "a navigation-map JSON (UTF-8)", NavMapError):
+        with open(path, encoding="utf-8") as fh:
+            data = json.load(fh)
+    if not isinstance(data, dict):
+        raise NavMapError(f"navmap {path}: expected a JSON object (a networkx node-link graph), "
+                          f"got {type(data).__name__}", path=path)
     for key in ("nodes", "adjacency"):
         if key not in data or not isinstance(data[key], list):
-            raise ValueError(f"navmap {path}: expected a networkx node-link graph with a list "
-                             f"{key!r}, got keys {sorted(data)[:10]}")
+            raise NavMapError(f"navmap {path}: expected a networkx node-link graph with a list "
+                              f"{key!r}, got keys {sorted(data)[:10]}", path=path)
     nodes, adj = data["nodes"], data["adjacency"]
     if len(nodes) != len(adj):
-        raise ValueError(f"navmap {path}: expected one adjacency list per node ({len(nodes)}), "
-                         f"got {len(adj)}")
+        raise NavMapError(f"navmap {path}: expected one adjacency list per node ({len(nodes)}), "
+                          f"got {len(adj)}", path=path)
     try:
         xy = np.array([(n["x"], n["y"]) for n in nodes], np.float64).reshape(-1, 2)
-        index = {n["id"]: i for i, n in enumerate(nodes)}
-    except (KeyError, TypeError) as e:
-        raise ValueError(f"navmap {path}: expected nodes with 'x', 'y' and 'id', got "
-                         f"{nodes[0] if nodes else None!r}") from e
+        ids = [n["id"] for n in nodes]
+        index = {i: k for k, i in enumerate(ids)}
+    except (KeyError, TypeError, ValueError) as e:
+        raise NavMapError(f"navmap {path}: expected nodes with numeric 'x', 'y' and an 'id', "
+                          f"got {nodes[0] if nodes else None!r:.100} ({e})", path=path) from None
+    if len(index) != len(ids):
+        seen: set = set()
+        dup = next(i for i in ids if i in seen or seen.add(i))  # type: ignore[func-returns-value]
+        raise NavMapError(f"navmap {path}: expected unique node ids, got id {dup!r} "
+                          f"{ids.count(dup)} times (edges to it would be ambiguous)", path=path)
     if not np.isfinite(xy).all():
         bad = int(np.nonzero(~np.isfinite(xy).all(1))[0][0])
-        raise ValueError(f"navmap {path}: node {bad}: expected finite x/y, got {xy[bad].tolist()}")
+        raise NavMapError(f"navmap {path}: node {bad}: expected finite x/y, got "
+                          f"{xy[bad].tolist()}", path=path)
+    _check_extent(path, xy, ids)
     directed = set()
     for i, lst in enumerate(adj):
+        if not isinstance(lst, list):
+            raise NavMapError(f"navmap {path}: adjacency[{i}]: expected a list, got "
+                              f"{type(lst).__name__}", path=path)
         for e in lst:
-            j = index.get(e.get("id") if isinstance(e, dict) else None)
+            try:
+                j = index.get(e.get("id") if isinstance(e, dict) else None)
+            except TypeError:  # an unhashable id
+                j = None
             if j is None:
-                raise ValueError(f"navmap {path}: adjacency[{i}]: expected a known node id, "
-                                 f"got {e!r}")
+                raise NavMapError(f"navmap {path}: adjacency[{i}]: expected a known node id, "
+                                  f"got {e!r:.100}", path=path)
             directed.add((i, j))
     self_loops = sum(1 for i, j in directed if i == j)
     undirected = sorted({(min(i, j), max(i, j)) for i, j in directed if i != j})
     two_way = sum(1 for i, j in undirected if (i, j) in directed and (j, i) in directed)
     edges = np.array(undirected, np.int64).reshape(-1, 2)
+    if len(edges):
+        length = np.linalg.norm(xy[edges[:, 0]] - xy[edges[:, 1]], axis=1)
+        k = int(length.argmax())
+        if length[k] > MAX_SEGMENT_LENGTH:
+            raise NavMapError(f"navmap {path}: segment {ids[edges[k, 0]]!r} -> "
+                              f"{ids[edges[k, 1]]!r}: expected at most {MAX_SEGMENT_LENGTH:g} m, "
+                              f"got {length[k]:.6g} m", path=path)
     return xy, edges, {"directed": len(directed), "two_way": two_way, "self_loops": self_loops}
+
+
+def _check_extent(path: Path, xy: np.ndarray, ids: list) -> None:
+    """Nodes inside the city's stated extent (:data:`CITY_EXTENTS`), or in a square of
+    :data:`MAX_CITY_SPAN` metres for other cities."""
+    if len(xy) == 0:
+        return
+    box = CITY_EXTENTS.get(path.stem)
+    if box is not None:
+        out = ((xy < box[:2]) | (xy > box[2:])).any(1)
+        if out.any():
+            k = int(np.nonzero(out)[0][0])
+            raise NavMapError(f"navmap {path}: node {ids[k]!r}: expected x/y inside the "
+                              f"{path.stem} extent {list(box)}, got {xy[k].tolist()}", path=path)
+        return
+    span = xy.max(0) - xy.min(0)
+    if span.max() > MAX_CITY_SPAN:
+        axis = int(span.argmax())
+        k = int(np.abs(xy[:, axis] - np.median(xy[:, axis])).argmax())
+        raise NavMapError(f"navmap {path}: node {ids[k]!r} at {xy[k].tolist()}: expected the "
+                          f"nodes of one city within {MAX_CITY_SPAN:g} m, got a span of "
+                          f"{span.max():.6g} m", path=path)
 
 
 @functools.lru_cache(maxsize=16)

@@ -6,6 +6,11 @@ resolves only the globals on an allow-list (what numpy needs to rebuild arrays, 
 scalars, plain builtin types, ``collections`` containers, and ``_codecs.encode``, which
 protocol-2 pickles use to spell bytes); any other global raises
 :class:`ForbiddenGlobalError` *before* it is imported or called. Persistent ids are refused too.
+
+Allowed callables cannot be made to allocate what the file does not hold: ``bytes`` and
+``bytearray`` refuse a size argument (``bytes(10**9)`` is a 30-byte pickle that would zero a
+gigabyte), and ``range`` is capped at :data:`MAX_RANGE` items (``list(range(n))`` likewise).
+Arguments that are data (a ``str`` with an encoding, a list of ints) are accepted.
 """
 
 from __future__ import annotations
@@ -22,8 +27,12 @@ from typing import Any
 
 import numpy as np
 
+from trnet.errors import TrnetError
 
-class ForbiddenGlobalError(pickle.UnpicklingError):
+MAX_RANGE = 1_000_000  # items a pickled range() may span
+
+
+class ForbiddenGlobalError(pickle.UnpicklingError, TrnetError):
     """The pickle names a global outside the allow-list."""
 
     def __init__(self, module: str, name: str, source: str) -> None:
@@ -53,6 +62,25 @@ _NUMPY_CORE = {
     "numeric._frombuffer": _numpy_attr("numeric._frombuffer"),
 }
 
+def _no_size(t: type) -> Callable[..., Any]:
+    """``t`` (``bytes`` / ``bytearray``) that refuses an integer size argument."""
+    def make(*args: Any) -> Any:
+        if args and isinstance(args[0], int):
+            raise pickle.UnpicklingError(f"refusing {t.__name__}({args[0]!r}): a size argument "
+                                         f"allocates memory the file does not hold")
+        return t(*args)
+    make.__name__ = t.__name__
+    return make
+
+
+def _capped_range(*args: Any) -> range:
+    r = range(*args)
+    if len(r) > MAX_RANGE:
+        raise pickle.UnpicklingError(f"refusing range{args!r}: {len(r)} items, more than "
+                                     f"{MAX_RANGE}")
+    return r
+
+
 ALLOWED: dict[tuple[str, str], Callable[[], Any]] = {
     ("numpy", "ndarray"): lambda: np.ndarray,
     ("numpy", "dtype"): lambda: np.dtype,
@@ -64,8 +92,10 @@ ALLOWED: dict[tuple[str, str], Callable[[], Any]] = {
     ("collections", "OrderedDict"): lambda: collections.OrderedDict,
     ("collections", "deque"): lambda: collections.deque,
     **{("builtins", t.__name__): (lambda t=t: t)
-       for t in (int, float, complex, bool, str, bytes, bytearray, list, tuple, dict, set,
-                 frozenset, slice, range)},
+       for t in (int, float, complex, bool, str, list, tuple, dict, set, frozenset, slice)},
+    ("builtins", "bytes"): lambda: _no_size(bytes),
+    ("builtins", "bytearray"): lambda: _no_size(bytearray),
+    ("builtins", "range"): lambda: _capped_range,
 }
 
 

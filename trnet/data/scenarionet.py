@@ -44,8 +44,10 @@ import numpy as np
 from trnet import point_types as pt
 from trnet.data.av1 import natural_key
 from trnet.data.batch import crop_polylines
-from trnet.data.safe_pickle import safe_load
+from trnet.data.files import regular_files
+from trnet.data.safe_pickle import ForbiddenGlobalError, safe_load
 from trnet.data.scene import Scene, SkipReport
+from trnet.errors import DataError, reading
 
 TRACK_TYPES = {"VEHICLE": "vehicle", "PEDESTRIAN": "pedestrian", "CYCLIST": "cyclist"}
 STATIC_TYPES = ("TRAFFIC_CONE", "TRAFFIC_BARRIER")
@@ -57,7 +59,7 @@ PREFIX_MAP_TYPES = (("LANE_", pt.LANE_CENTERLINE), ("ROAD_LINE_", pt.LANE_BOUNDA
                     ("ROAD_EDGE_", pt.ROAD_EDGE))
 
 
-class ScenarioNetFormatError(ValueError):
+class ScenarioNetFormatError(DataError):
     """The pickle is not a ScenarioNet scenario of the expected layout."""
 
 
@@ -80,8 +82,13 @@ def _need(d: Any, key: str, where: str) -> Any:
 
 
 def read_scenario(path: str | os.PathLike) -> dict:
-    """Load one ``sd_*.pkl`` (restricted unpickler) and check its top-level layout."""
-    sd = safe_load(path)
+    """Load one ``sd_*.pkl`` (restricted unpickler) and check its top-level layout.
+
+    An unreadable, truncated or empty pickle raises :class:`ScenarioNetFormatError` naming the
+    file; a pickle naming a forbidden global raises
+    :class:`~trnet.data.safe_pickle.ForbiddenGlobalError`."""
+    with reading(path, "a ScenarioNet scenario pickle", ScenarioNetFormatError):
+        sd = safe_load(path)
     for key in ("id", "tracks", "map_features", "metadata"):
         _need(sd, key, f"scenarionet {path}")
     return sd
@@ -92,12 +99,19 @@ def source_dt(sd: dict, where: str = "scenario") -> float:
     rounded to the millisecond."""
     md = sd["metadata"]
     if md.get("sample_rate"):
-        return float(md["sample_rate"])
-    ts = np.asarray(md.get("ts", []), np.float64)
-    if ts.size < 2:
-        raise ScenarioNetFormatError(f"{where}: expected metadata 'sample_rate' or 'ts', got "
-                                     f"neither")
-    return round(float(np.median(np.diff(ts))), 3)
+        dt = float(md["sample_rate"])
+        what = f"metadata 'sample_rate' {md['sample_rate']!r}"
+    else:
+        ts = np.asarray(md.get("ts", []), np.float64).reshape(-1)
+        if ts.size < 2:
+            raise ScenarioNetFormatError(f"{where}: expected metadata 'sample_rate' or 'ts', got "
+                                         f"neither")
+        dt = round(float(np.median(np.diff(ts))), 3)
+        what = f"metadata 'ts' (median step {dt:g} s over {ts.size} timestamps)"
+    if not (np.isfinite(dt) and dt > 0):
+        raise ScenarioNetFormatError(f"{where}: expected a positive, finite step in seconds, got "
+                                     f"{what}: all-equal or decreasing timestamps?")
+    return dt
 
 
 def subsample_factor(dt_src: float, rate_hz: float | None) -> int:
@@ -116,10 +130,13 @@ def subsample_factor(dt_src: float, rate_hz: float | None) -> int:
 
 
 def scenario_tracks(sd: dict, k: int = 1, where: str = "scenario") -> dict:
-    """All tracks, subsampled every ``k`` steps: ``positions [A,T,2]`` float32, ``headings
-    [A,T]`` float32, ``valid [A,T]`` bool, ``ids``, ``types`` (source type strings)."""
+    """All tracks, subsampled every ``k`` steps: ``positions [A,T,2]`` float64, ``headings
+    [A,T]`` float32, ``valid [A,T]`` bool, ``ids``, ``types`` (source type strings), and
+    ``non_finite``: how many states marked valid had a NaN/inf position (they become unobserved
+    steps)."""
     tracks = sd["tracks"]
     ids, types, pos, head, val = [], [], [], [], []
+    non_finite = 0  # states marked valid whose position is NaN/inf: left out, counted
     for tid, tr in tracks.items():
         w = f"{where} track {tid!r}"
         state = _need(tr, "state", w)
@@ -134,6 +151,7 @@ def scenario_tracks(sd: dict, k: int = 1, where: str = "scenario") -> dict:
                                          f"got {len(v)} and {len(h)}")
         v = v.astype(np.float64) > 0.5 if v.dtype != bool else v
         ok = v & np.isfinite(p[:, :2]).all(1)
+        non_finite += int((v & ~ok).sum())
         h = np.where(ok & np.isfinite(h), h, 0.0)
         ids.append(str(tid))
         types.append(str(_need(tr, "type", w)))
@@ -144,16 +162,15 @@ def scenario_tracks(sd: dict, k: int = 1, where: str = "scenario") -> dict:
     if any(len(p) != T for p in pos):
         raise ScenarioNetFormatError(f"{where}: expected every track to have the same length, "
                                      f"got {sorted({len(p) for p in pos})}")
-    return {"ids": ids, "types": types,
-            "positions": np.stack(pos).astype(np.float32) if pos else np.zeros((0, T, 2),
-                                                                                np.float32),
+    return {"ids": ids, "types": types, "non_finite": non_finite,
+            "positions": np.stack(pos) if pos else np.zeros((0, T, 2)),  # float64, unrounded
             "headings": np.stack(head).astype(np.float32) if head else np.zeros((0, T),
                                                                                 np.float32),
             "valid": np.stack(val) if val else np.zeros((0, T), bool)}
 
 
 def scenario_map(sd: dict, report: SkipReport | None = None, name: str = "scenario") -> dict:
-    """Map features -> ``polylines`` ([P,2] float32), ``types`` (int64), ``ids`` (str) and the
+    """Map features -> ``polylines`` ([P,2] float64), ``types`` (int64), ``ids`` (str) and the
     ``lane_graph`` (lane id -> {entry, exit, left, right} ids, where present)."""
     polys, types, ids = [], [], []
     lane_graph: dict[str, dict[str, list[str]]] = {}
@@ -178,7 +195,7 @@ def scenario_map(sd: dict, report: SkipReport | None = None, name: str = "scenar
             idx = pt.OTHER
             if report is not None:
                 report.add(f"map_type_unknown:{ftype}", f"{name}:{fid}")
-        polys.append(geom[:, :2].astype(np.float32))
+        polys.append(np.ascontiguousarray(geom[:, :2]))  # float64, recentred when batched
         types.append(idx)
         ids.append(str(fid))
         if ftype.startswith("LANE_"):
@@ -219,6 +236,8 @@ def windows_from_scenario(sd: dict, past: int, future: int, stride: int | None =
     dt_src = source_dt(sd, name)
     k = subsample_factor(dt_src, rate_hz)
     tr = scenario_tracks(sd, k, name)
+    if tr["non_finite"]:
+        report.add("track_states_non_finite_left_out", name, tr["non_finite"])
     keep = np.ones(len(tr["ids"]), bool)
     agent_types = []
     left_out: Counter = Counter()
@@ -284,14 +303,17 @@ def windows_from_scenario(sd: dict, past: int, future: int, stride: int | None =
     return scenes
 
 
-def list_scenarionet_files(directory: str | os.PathLike) -> list[Path]:
+def list_scenarionet_files(directory: str | os.PathLike,
+                           report: SkipReport | None = None) -> list[Path]:
     """Every scenario pickle under ``directory`` (recursively; ``dataset_*.pkl`` index files are
-    not scenarios), in natural order of their relative paths."""
+    not scenarios), in natural order of their relative paths. Symlink loops and broken links are
+    counted in ``report``; without one they raise :class:`ScenarioNetFormatError`."""
     d = Path(directory)
     if not d.is_dir():
         raise FileNotFoundError(f"scenarionet: expected a folder of sd_*.pkl files, got {d}")
-    files = [p for p in d.rglob("*.pkl") if p.is_file() and not p.name.startswith("dataset_")]
-    return sorted(files, key=lambda p: natural_key(str(p.relative_to(d))))
+    cands = sorted((p for p in d.rglob("*.pkl") if not p.name.startswith("dataset_")),
+                   key=lambda p: natural_key(str(p.relative_to(d))))
+    return regular_files(cands, report, name=lambda p: str(p.relative_to(d)))
 
 
 def _progress(it: Iterable, total: int, enabled: bool) -> Iterable:
@@ -312,25 +334,38 @@ def read_scenarionet_dir(directory: str | os.PathLike, past: int, future: int,
                          ) -> tuple[list[Scene], SkipReport]:
     """Read every scenario under ``directory`` and cut it into windows.
 
-    Malformed pickles raise when ``strict``, else they are counted under ``"format_error"``
-    (a pickle naming a forbidden global always raises). ``limit`` caps the number of *files*.
+    Malformed or unreadable pickles (truncated, empty, another layout, a symlink loop) raise
+    :class:`ScenarioNetFormatError` naming the file when ``strict``, else they are counted under
+    their reason (``"format_error"``, ``"unreadable"``, ``"symlink_loop"``, ...); a pickle naming
+    a forbidden global always raises. ``limit`` caps the number of *files*.
     """
-    files = list_scenarionet_files(directory)
+    if past < 1 or future < 1 or (stride is not None and stride < 1) \
+            or (rate_hz is not None and not rate_hz > 0):
+        raise ValueError(f"read_scenarionet_dir: expected past >= 1, future >= 1, stride >= 1 "
+                         f"and rate_hz > 0, got past={past}, future={future}, stride={stride}, "
+                         f"rate_hz={rate_hz}")
+    report = SkipReport()
+    files = list_scenarionet_files(directory, None if strict else report)
     if limit is not None:
         files = files[:limit]
-    report = SkipReport()
     scenes: list[Scene] = []
     root = Path(directory)
     for f in _progress(files, len(files), progress):
         name = str(f.relative_to(root))
+        part = SkipReport()  # merged only if the file reads whole
         try:
             sd = read_scenario(f)
-            scenes.extend(windows_from_scenario(sd, past, future, stride, rate_hz,
-                                                min_displacement, map_radius, include_static,
-                                                report, name))
-        except ScenarioNetFormatError:
+            with reading(f, "a ScenarioNet scenario", ScenarioNetFormatError, content=True):
+                got = windows_from_scenario(sd, past, future, stride, rate_hz, min_displacement,
+                                            map_radius, include_static, part, name)
+        except ForbiddenGlobalError:
+            raise
+        except DataError as e:
             if strict:
                 raise
-            report.add("format_error", name)
+            report.add(e.reason, name)
+            continue
+        scenes.extend(got)
+        report.merge(part)
     report.kept = len(scenes)
     return scenes, report

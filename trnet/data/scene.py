@@ -28,7 +28,9 @@ class Scene:
 
     Attributes:
         scene_id: a stable identifier (file stem, scenario id, ...).
-        positions: ``[A,T,2]`` float32, x/y in metres, in the source frame.
+        positions: ``[A,T,2]`` float32, or float64 where the source's coordinates are large
+            (the AV1, AV2 and ScenarioNet readers keep float64: city frames), x/y in metres, in
+            the source frame. Batching recentres in float64 before casting to float32.
         headings: ``[A,T]`` float32, radians (0 = +x, counter-clockwise).
         valid: ``[A,T]`` bool, whether the agent was observed at that step.
         agent_ids: ``A`` strings.
@@ -36,7 +38,8 @@ class Scene:
         target_indices: ``[K]`` int64, indices into the agent axis of the agents to predict.
         current_index: the step ``t`` of "now": the past is ``[:t+1]``, the future ``[t+1:]``.
         dt: seconds per step.
-        map_polylines: list of ``[P_i,2]`` float32 polylines in the same frame (may be empty).
+        map_polylines: list of ``[P_i,2]`` float32 (or float64, like ``positions``) polylines in
+            the same frame (may be empty).
         map_types: ``[len(map_polylines)]`` int64 point types from :mod:`trnet.point_types`.
         city: the city / map name, when the source has one.
         meta: free-form JSON-serialisable extras (source file, dataset name, ...).
@@ -81,7 +84,7 @@ class Batch:
         agent_mask: ``[B,N]`` valid agents; ``target_mask`` ``[B,N]`` agents to predict/refine.
         agent_types: ``[B,N]`` long, index into :data:`AGENT_TYPES`.
         scene: the map as a :class:`~trnet.types.SceneContext`.
-        offsets: ``[B,2]`` the translation from the source frame.
+        offsets: ``[B,2]`` float64, the translation from the source frame (unrounded).
         scene_ids: ``B`` strings.
         excluded_agents: per reason, a ``B``-list of how many agents of each scene were left out
             (``"no_current_step"``: not observed at the current step; ``"over_max_agents"``:
