@@ -4,7 +4,9 @@
   pickled code is never run. A file that needs more than plain containers and tensors raises
   :class:`CheckpointError` naming the file and the globals it needs.
 * :func:`save_safetensors` / :func:`load_safetensors`: the port's weights as safetensors with
-  its config as JSON (beside the file and in the safetensors metadata). Writes are atomic.
+  its config as JSON (beside the file and in the safetensors metadata). Writes are atomic, the
+  metadata sorted, and a content hash of the tensors is checked on load
+  (:mod:`trnet.tensorfile`; files written before it load unchecked).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from torch import Tensor
 from trnet.adapters.hivt.model import HiVT, HiVTConfig
 
 from trnet import errors
-from trnet.checkpoint import atomic_write
+from trnet.checkpoint import atomic_write, load_tensors, save_tensors
 
 CONFIG_KEY = "hivt_config"
 FORMAT = "trnet.hivt/1"
@@ -158,13 +160,10 @@ def save_safetensors(model: HiVT, path: str | os.PathLike,
                      metadata: Mapping[str, str] | None = None) -> Path:
     """Write ``path`` (safetensors) and ``path`` with suffix ``.json`` (the config), atomically.
     Returns the safetensors path."""
-    from safetensors.torch import save_file
-
     path = Path(path)
     cfg = model.config.to_dict()
     meta = {"format": FORMAT, CONFIG_KEY: json.dumps(cfg, sort_keys=True), **(metadata or {})}
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    _atomic(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+    save_tensors(path, model.state_dict(), metadata=meta)
     doc = {"format": FORMAT, "config": cfg, "weights": path.name, **(metadata or {})}
     _atomic(path.with_suffix(".json"),
             lambda tmp: tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n"))
@@ -174,7 +173,6 @@ def save_safetensors(model: HiVT, path: str | os.PathLike,
 def load_safetensors(path: str | os.PathLike, device: str | torch.device = "cpu") -> HiVT:
     """Read weights written by :func:`save_safetensors` into a new :class:`HiVT` (strict)."""
     from safetensors import safe_open
-    from safetensors.torch import load_file
 
     path = Path(path)
     if not path.is_file():
@@ -195,8 +193,7 @@ def load_safetensors(path: str | os.PathLike, device: str | torch.device = "cpu"
             cfg_dict = json.loads(meta[CONFIG_KEY])
     with errors.reading(path, "a HiVT config", CheckpointError, content=True):
         model = HiVT(HiVTConfig.from_dict(cfg_dict))
-    with errors.reading(path, "a HiVT safetensors file", CheckpointError):
-        state = load_file(str(path), device=str(device))
+    state = load_tensors(path, device=str(device))  # content hash checked when recorded
     try:
         model.load_state_dict(state, strict=True)
     except RuntimeError as err:

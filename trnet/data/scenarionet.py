@@ -87,7 +87,7 @@ def read_scenario(path: str | os.PathLike) -> dict:
     An unreadable, truncated or empty pickle raises :class:`ScenarioNetFormatError` naming the
     file; a pickle naming a forbidden global raises
     :class:`~trnet.data.safe_pickle.ForbiddenGlobalError`."""
-    with reading(path, "a ScenarioNet scenario pickle", ScenarioNetFormatError):
+    with reading(path, "a ScenarioNet scenario pickle", ScenarioNetFormatError, content=True):
         sd = safe_load(path)
     for key in ("id", "tracks", "map_features", "metadata"):
         _need(sd, key, f"scenarionet {path}")
