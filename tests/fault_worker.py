@@ -26,19 +26,19 @@ from pathlib import Path
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import numpy as np  # noqa: E402
-import torch  # noqa: E402
-from helpers import random_inputs  # noqa: E402
+import numpy as np
+import torch
+from helpers import random_inputs
 
 torch.set_num_threads(1)
 
-import trnet.atomic  # noqa: E402
-from trnet import TRNet, TRNetConfig  # noqa: E402
-from trnet.cache import ProposalCache, write_cache  # noqa: E402
-from trnet.data.scene import Scene  # noqa: E402
-from trnet.data.store import load_scenes_dir, save_scenes  # noqa: E402
-from trnet.errors import TrnetError  # noqa: E402
-from trnet.train import STATE_NAME, TrainConfig, fit, load_train_state  # noqa: E402
+import trnet.atomic
+from trnet import TRNet, TRNetConfig
+from trnet.cache import ProposalCache, write_cache
+from trnet.data.scene import Scene
+from trnet.data.store import load_scenes_dir, save_scenes
+from trnet.errors import TrnetError
+from trnet.train import STATE_NAME, TrainConfig, fit, load_train_state
 
 
 # --- killing at the k-th step -----------------------------------------------------------------
@@ -268,7 +268,7 @@ def run_train(root: Path, seed: int) -> dict:
 
 def main() -> None:
     root = Path(sys.argv[1])
-    sys.stdout = open(os.devnull, "w")  # fit's per-epoch lines
+    sys.stdout = open(os.devnull, "w")  # noqa: SIM115 - fit's per-epoch lines, until exit
     seed = int(sys.argv[2]) if len(sys.argv) > 2 else 0
     results = {}
 

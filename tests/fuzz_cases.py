@@ -34,9 +34,8 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from helpers import random_inputs  # noqa: E402
 
-from trnet.errors import TrnetError  # noqa: E402
+from trnet.errors import TrnetError
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FLIPS = (0.03, 0.3, 0.6, 0.97)  # where (fraction of the file) a byte is flipped
@@ -114,9 +113,8 @@ def _dup_row(rows: list[list[str]]) -> list[list[str]]:
 
 def _dup_reducing_steps(rows: list[list[str]]) -> list[list[str]]:
     """The rows of the last timestamp replaced by copies of the previous one's."""
-    last, prev = rows[-1][0], None
-    stamps = sorted({r[0] for r in rows}, key=float)
-    prev = stamps[-2]
+    last = rows[-1][0]
+    prev = sorted({r[0] for r in rows}, key=float)[-2]
     return [([prev] + r[1:]) if r[0] == last else r for r in rows]
 
 
@@ -125,7 +123,7 @@ def av1_subject(real: bool) -> Subject:
 
     def build(d: Path) -> Path:
         if real:
-            src = sorted((SHARED / "av1").glob("*.csv.gz"))[0]
+            src = min((SHARED / "av1").glob("*.csv.gz"))
             return Path(shutil.copy(src, d / src.name))
         p = d / "1.csv"
         p.write_text(av1_csv(synthetic_av1_rows()))
@@ -180,7 +178,7 @@ def scenarionet_subject(real: bool) -> Subject:
 
     def build(d: Path) -> Path:
         if real:
-            src = sorted((SHARED / "scenarionet" / "overpass").glob("sd_*.pkl"))[0]
+            src = min((SHARED / "scenarionet" / "overpass").glob("sd_*.pkl"))
             return Path(shutil.copy(src, d / src.name))
         p = d / "sd_toy.pkl"
         p.write_bytes(pickle.dumps(synthetic_scenario(), protocol=4))
@@ -372,8 +370,11 @@ def head_subject() -> Subject:
 
 
 def hivt_subject(official: bool) -> Subject:
-    from trnet.adapters.hivt.checkpoint import (load_official_checkpoint, load_safetensors,
-                                                save_safetensors)
+    from trnet.adapters.hivt.checkpoint import (
+        load_official_checkpoint,
+        load_safetensors,
+        save_safetensors,
+    )
     from trnet.adapters.hivt.model import HiVT, HiVTConfig
 
     def build(d: Path) -> Path:

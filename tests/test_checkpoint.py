@@ -10,8 +10,14 @@ import torch
 
 import trnet
 from trnet import TRNet, TRNetConfig
-from trnet.checkpoint import (CONFIG_NAME, WEIGHTS_NAME, atomic_write, read_head, read_metadata,
-                              save_tensors)
+from trnet.checkpoint import (
+    CONFIG_NAME,
+    WEIGHTS_NAME,
+    atomic_write,
+    read_head,
+    read_metadata,
+    save_tensors,
+)
 from trnet.errors import CheckpointError
 
 

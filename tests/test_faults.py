@@ -34,7 +34,7 @@ from trnet.data.scenarionet import ScenarioNetFormatError, read_scenarionet_dir
 from trnet.data.store import load_scenes_dir, save_scenes
 from trnet.errors import DataError
 from trnet.provenance import ProvenanceWarning, warn_if_other_first_stage
-from trnet.types import Proposals, SceneContext
+from trnet.types import SceneContext
 
 HERE = Path(__file__).resolve().parent
 
@@ -314,7 +314,7 @@ def test_navmap_other_city_bounded_by_span(tmp_path):
 
 @pytest.mark.skipif(not (SHARED / "av1").is_dir(), reason="no ../shared/data/av1")
 def test_issue_real_av1_shifted_by_1e7_gives_the_same_batch_to_1mm(tmp_path):
-    src = sorted((SHARED / "av1").glob("*.csv.gz"))[0]
+    src = min((SHARED / "av1").glob("*.csv.gz"))
     lines = gzip.decompress(src.read_bytes()).decode().splitlines()
     out = [lines[0]]
     for line in lines[1:]:
@@ -351,10 +351,13 @@ def test_issue_av1_duplicates_reducing_timestamps_are_a_format_error(tmp_path):
 
 
 # --- §7: the issue's cases -------------------------------------------------------------------------
-@pytest.mark.parametrize("payload", [b"\x80\x04\x8c\x08builtins\x8c\x05bytes\x93J\x00\xca\x9a;\x85R.",
-                                     b"\x80\x04\x8c\x08builtins\x8c\tbytearray\x93J\x00\xca\x9a;\x85R.",
-                                     b"\x80\x04\x8c\x08builtins\x8c\x04list\x93\x8c\x08builtins"
-                                     b"\x8c\x05range\x93J\x00\xca\x9a;\x85R\x85R."])
+BYTES_1GB = b"\x80\x04\x8c\x08builtins\x8c\x05bytes\x93J\x00\xca\x9a;\x85R."  # bytes(10**9)
+BYTEARRAY_1GB = b"\x80\x04\x8c\x08builtins\x8c\tbytearray\x93J\x00\xca\x9a;\x85R."
+LIST_RANGE_1G = (b"\x80\x04\x8c\x08builtins\x8c\x04list\x93\x8c\x08builtins"
+                 b"\x8c\x05range\x93J\x00\xca\x9a;\x85R\x85R.")  # list(range(10**9))
+
+
+@pytest.mark.parametrize("payload", [BYTES_1GB, BYTEARRAY_1GB, LIST_RANGE_1G])
 def test_unpickler_refuses_size_arguments(payload):
     assert len(payload) < 60
     with pytest.raises(pickle.UnpicklingError, match="refusing"):

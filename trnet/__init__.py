@@ -6,7 +6,6 @@
 """
 
 from trnet._version import __version__
-
 from trnet.adapter import Adapter, CallableAdapter, HookAdapter
 from trnet.config import TRNetConfig
 from trnet.model import TRNet

@@ -183,9 +183,9 @@ def load_safetensors(path: str | os.PathLike, device: str | torch.device = "cpu"
                             content=True):
             cfg_dict = json.loads(sidecar.read_bytes().decode("utf-8"))["config"]
     else:
-        with errors.reading(path, "a HiVT safetensors file", CheckpointError):
-            with safe_open(str(path), framework="pt") as f:
-                meta = f.metadata() or {}
+        with errors.reading(path, "a HiVT safetensors file", CheckpointError), \
+                safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
         if CONFIG_KEY not in meta:
             raise CheckpointError(f"{path}: no {sidecar.name} beside it and no {CONFIG_KEY!r} "
                                   "in its metadata, so the HiVT configuration is unknown")

@@ -201,9 +201,9 @@ def _chains(n_nodes: int, edges: np.ndarray) -> list[np.ndarray]:
 
 
 def _read_graph(path: Path) -> tuple[np.ndarray, np.ndarray, dict]:
-    with reading(path, "a navigation-map JSON (UTF-8)", NavMapError):
-        with open(path, encoding="utf-8") as fh:
-            data = json.load(fh)
+    with reading(path, "a navigation-map JSON (UTF-8)", NavMapError), \
+            open(path, encoding="utf-8") as fh:
+        data = json.load(fh)
     if not isinstance(data, dict):
         raise NavMapError(f"navmap {path}: expected a JSON object (a networkx node-link graph), "
                           f"got {type(data).__name__}", path=path)
