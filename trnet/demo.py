@@ -21,6 +21,7 @@ from pathlib import Path
 import torch
 
 from trnet import jobs
+from trnet.atomic import atomic_write_text
 from trnet.baseline import BaselineConfig
 from trnet.cache import ProposalCache
 from trnet.data.sources import split_scenes
@@ -97,7 +98,7 @@ def run(out_dir: str | Path = "trnet-demo", train: bool = False, epochs: int | N
     result = jobs.evaluate_two_stage(first, head, held_s, progress=progress)
     result["weights"] = str(weights)
     print(jobs.format_table(result))
-    (out / "results.json").write_text(json.dumps(result, indent=2) + "\n")
+    atomic_write_text(out / "results.json", json.dumps(result, indent=2) + "\n")
     png = draw(first, head, held_s[:max_examples], out / "demo.png")
     print(f"wrote {out / 'results.json'} and {png} ({time.time() - t0:.0f} s)")
     return result

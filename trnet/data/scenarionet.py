@@ -130,7 +130,7 @@ def subsample_factor(dt_src: float, rate_hz: float | None) -> int:
 
 
 def scenario_tracks(sd: dict, k: int = 1, where: str = "scenario") -> dict:
-    """All tracks, subsampled every ``k`` steps: ``positions [A,T,2]`` float64, ``headings
+    """All tracks, subsampled every ``k`` steps: ``positions [A,T,2]`` float32, ``headings
     [A,T]`` float32, ``valid [A,T]`` bool, ``ids``, ``types`` (source type strings), and
     ``non_finite``: how many states marked valid had a NaN/inf position (they become unobserved
     steps)."""
@@ -163,14 +163,17 @@ def scenario_tracks(sd: dict, k: int = 1, where: str = "scenario") -> dict:
         raise ScenarioNetFormatError(f"{where}: expected every track to have the same length, "
                                      f"got {sorted({len(p) for p in pos})}")
     return {"ids": ids, "types": types, "non_finite": non_finite,
-            "positions": np.stack(pos) if pos else np.zeros((0, T, 2)),  # float64, unrounded
+            # float32, as before: the committed PGP example numbers were made so (nuScenes and
+            # Waymo coordinates are small); float64 here would move them by ~1e-5 relative
+            "positions": np.stack(pos).astype(np.float32) if pos else np.zeros((0, T, 2),
+                                                                                np.float32),
             "headings": np.stack(head).astype(np.float32) if head else np.zeros((0, T),
                                                                                 np.float32),
             "valid": np.stack(val) if val else np.zeros((0, T), bool)}
 
 
 def scenario_map(sd: dict, report: SkipReport | None = None, name: str = "scenario") -> dict:
-    """Map features -> ``polylines`` ([P,2] float64), ``types`` (int64), ``ids`` (str) and the
+    """Map features -> ``polylines`` ([P,2] float32), ``types`` (int64), ``ids`` (str) and the
     ``lane_graph`` (lane id -> {entry, exit, left, right} ids, where present)."""
     polys, types, ids = [], [], []
     lane_graph: dict[str, dict[str, list[str]]] = {}
@@ -195,7 +198,7 @@ def scenario_map(sd: dict, report: SkipReport | None = None, name: str = "scenar
             idx = pt.OTHER
             if report is not None:
                 report.add(f"map_type_unknown:{ftype}", f"{name}:{fid}")
-        polys.append(np.ascontiguousarray(geom[:, :2]))  # float64, recentred when batched
+        polys.append(geom[:, :2].astype(np.float32))
         types.append(idx)
         ids.append(str(fid))
         if ftype.startswith("LANE_"):

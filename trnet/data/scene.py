@@ -29,7 +29,7 @@ class Scene:
     Attributes:
         scene_id: a stable identifier (file stem, scenario id, ...).
         positions: ``[A,T,2]`` float32, or float64 where the source's coordinates are large
-            (the AV1, AV2 and ScenarioNet readers keep float64: city frames), x/y in metres, in
+            (the AV1 and AV2 readers keep float64: city frames), x/y in metres, in
             the source frame. Batching recentres in float64 before casting to float32.
         headings: ``[A,T]`` float32, radians (0 = +x, counter-clockwise).
         valid: ``[A,T]`` bool, whether the agent was observed at that step.
