@@ -4,7 +4,9 @@
   pickled code is never run. A file that needs more than plain containers and tensors raises
   :class:`CheckpointError` naming the file and the globals it needs.
 * :func:`save_safetensors` / :func:`load_safetensors`: the port's weights as safetensors with
-  its config as JSON (beside the file and in the safetensors metadata). Writes are atomic.
+  its config as JSON (beside the file and in the safetensors metadata). Writes are atomic, the
+  metadata sorted, and a content hash of the tensors is checked on load
+  (:mod:`trnet.tensorfile`; files written before it load unchecked).
 """
 
 from __future__ import annotations
@@ -20,15 +22,17 @@ import torch
 from torch import Tensor
 from trnet.adapters.hivt.model import HiVT, HiVTConfig
 
-from trnet.checkpoint import atomic_write
+from trnet import errors
+from trnet.checkpoint import atomic_write, load_tensors, save_tensors
 
 CONFIG_KEY = "hivt_config"
 FORMAT = "trnet.hivt/1"
 _PREFIXES = ("model.", "module.", "net.")
 
 
-class CheckpointError(ValueError):
-    """A checkpoint that cannot be read safely or does not hold a HiVT state dict."""
+class CheckpointError(errors.CheckpointError):
+    """A checkpoint that cannot be read safely or does not hold a HiVT state dict (a
+    :class:`trnet.errors.DataError` naming the file)."""
 
 
 # --- official Lightning checkpoints ----------------------------------------------------------
@@ -74,7 +78,9 @@ def _safe_torch_load(path: Path, trusted_globals: Sequence[Any]) -> Any:
     except Exception as err:  # noqa: BLE001 - re-raised with the file's name and needs
         needs = _unsafe_globals(path, err)
         if needs is None:
-            raise CheckpointError(f"{path}: cannot be read as a torch checkpoint: {err}") from None
+            raise CheckpointError(f"{path}: cannot be read as a torch checkpoint (truncated or "
+                                  f"corrupt?): {type(err).__name__}: {err}",
+                                  reason="unreadable") from None
         raise CheckpointError(
             f"{path}: needs the pickled globals {needs}, which torch.load(weights_only=True) does "
             "not allow; trnet never runs code from a checkpoint. If you trust the file, pass "
@@ -154,13 +160,10 @@ def save_safetensors(model: HiVT, path: str | os.PathLike,
                      metadata: Mapping[str, str] | None = None) -> Path:
     """Write ``path`` (safetensors) and ``path`` with suffix ``.json`` (the config), atomically.
     Returns the safetensors path."""
-    from safetensors.torch import save_file
-
     path = Path(path)
     cfg = model.config.to_dict()
     meta = {"format": FORMAT, CONFIG_KEY: json.dumps(cfg, sort_keys=True), **(metadata or {})}
-    tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    _atomic(path, lambda tmp: save_file(tensors, str(tmp), metadata=meta))
+    save_tensors(path, model.state_dict(), metadata=meta)
     doc = {"format": FORMAT, "config": cfg, "weights": path.name, **(metadata or {})}
     _atomic(path.with_suffix(".json"),
             lambda tmp: tmp.write_text(json.dumps(doc, indent=2, sort_keys=True) + "\n"))
@@ -170,24 +173,29 @@ def save_safetensors(model: HiVT, path: str | os.PathLike,
 def load_safetensors(path: str | os.PathLike, device: str | torch.device = "cpu") -> HiVT:
     """Read weights written by :func:`save_safetensors` into a new :class:`HiVT` (strict)."""
     from safetensors import safe_open
-    from safetensors.torch import load_file
 
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such weights file")
     sidecar = path.with_suffix(".json")
     if sidecar.is_file():
-        cfg_dict = json.loads(sidecar.read_text())["config"]
+        with errors.reading(sidecar, "the JSON config of HiVT weights", CheckpointError,
+                            content=True):
+            cfg_dict = json.loads(sidecar.read_bytes().decode("utf-8"))["config"]
     else:
-        with safe_open(str(path), framework="pt") as f:
+        with errors.reading(path, "a HiVT safetensors file", CheckpointError), \
+                safe_open(str(path), framework="pt") as f:
             meta = f.metadata() or {}
         if CONFIG_KEY not in meta:
             raise CheckpointError(f"{path}: no {sidecar.name} beside it and no {CONFIG_KEY!r} "
                                   "in its metadata, so the HiVT configuration is unknown")
-        cfg_dict = json.loads(meta[CONFIG_KEY])
-    model = HiVT(HiVTConfig.from_dict(cfg_dict))
+        with errors.reading(path, f"JSON in the metadata {CONFIG_KEY!r}", CheckpointError):
+            cfg_dict = json.loads(meta[CONFIG_KEY])
+    with errors.reading(path, "a HiVT config", CheckpointError, content=True):
+        model = HiVT(HiVTConfig.from_dict(cfg_dict))
+    state = load_tensors(path, device=str(device))  # content hash checked when recorded
     try:
-        model.load_state_dict(load_file(str(path), device=str(device)), strict=True)
+        model.load_state_dict(state, strict=True)
     except RuntimeError as err:
         raise CheckpointError(f"{path}: weights do not fit its config {cfg_dict}: {err}") from None
     return model.to(device)
