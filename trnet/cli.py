@@ -42,6 +42,8 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weight-decay", type=float, default=1e-4)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-resume", action="store_true", help="ignore an existing train state")
+    p.add_argument("--extend", action="store_true",
+                   help="resume a finished or running run with more --epochs on purpose")
 
 
 ADAPTER_HELP = ("the first stage: a bundled name (baseline, cv, hivt, pgp), or your own as "
@@ -193,7 +195,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         idx = list(range(n - n_val))
         jobs.train_head(cache, args.out, hcfg, tcfg, indices=idx,
                         val_indices=list(range(n - n_val, n)) or None,
-                        resume=not args.no_resume)
+                        resume=not args.no_resume, allow_extend=args.extend)
         print(f"wrote {Path(args.out) / 'trnet'}")
         return 0
     if not args.data:
@@ -203,7 +205,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     bcfg = BaselineConfig(past=args.past or 20, horizon=args.future or 30,
                           use_map=args.map is not None or not args.data.startswith("av1"))
     scenes = load_split(args, bcfg.past, bcfg.horizon)
-    jobs.train_baseline(scenes, args.out, bcfg, tcfg, resume=not args.no_resume)
+    jobs.train_baseline(scenes, args.out, bcfg, tcfg, resume=not args.no_resume,
+                        allow_extend=args.extend)
     jobs.write_weights_info(args.out, {"adapter": "baseline", "past": bcfg.past,
                                        "future": bcfg.horizon,
                                        "map": args.map.split(":")[0] if args.map else None,
@@ -262,8 +265,11 @@ def cmd_eval(args: argparse.Namespace) -> int:
         if not args.head:
             raise ValueError("trnet eval --cache: --head DIR is required (a folder written by "
                              "save_pretrained); without a head there is nothing to compare")
+        from trnet.provenance import warn_if_other_first_stage
+
         cache = ProposalCache(args.cache)
         head = TRNet.from_pretrained(args.head)
+        warn_if_other_first_stage(args.head, cache)
         result = jobs.evaluate_cache(head, cache, convention=args.convention, ks=ks)
     else:
         own = bool(args.adapter) and (args.adapter == "cv" or ":" in args.adapter)

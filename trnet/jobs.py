@@ -11,10 +11,12 @@ Weights folder layout (what ``--weights DIR`` means everywhere)::
 
 from __future__ import annotations
 
+import hashlib
 import importlib
 import json
 import math
 from collections.abc import Callable, Iterator, Sequence
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any
 
@@ -144,8 +146,9 @@ def scene_batches(scenes: Sequence[Scene], make_batch: Callable[[Sequence[Scene]
 # --------------------------------------------------------------------------------------------
 def train_baseline(scenes: Sequence[Scene], out_dir: str | Path, bcfg: BaselineConfig,
                    tcfg: TrainConfig, max_agents: int = 64, progress: bool = True,
-                   resume: bool = True) -> BaselinePredictor:
-    """Train the built-in predictor on ``scenes``; its weights go to ``out_dir/first_stage``."""
+                   resume: bool = True, allow_extend: bool = False) -> BaselinePredictor:
+    """Train the built-in predictor on ``scenes``; its weights go to ``out_dir/first_stage``.
+    A resume must be the same run (scene ids, predictor and training config)."""
     torch.manual_seed(tcfg.seed)
     model = BaselinePredictor(bcfg)
     out = Path(out_dir)
@@ -160,8 +163,12 @@ def train_baseline(scenes: Sequence[Scene], out_dir: str | Path, bcfg: BaselineC
         return {"total": _unwrap(m).loss(m(batch), batch)}
 
     steps = math.ceil(len(scenes) / tcfg.batch_size)
+    fingerprint = hashlib.sha256(json.dumps(
+        {"scenes": [s.scene_id for s in scenes], "predictor": asdict(bcfg),
+         "max_agents": max_agents}, sort_keys=True).encode()).hexdigest()
     fit(model, loss, batches, steps, out / "first_stage_train", tcfg, progress=progress,
-        resume=resume, count=lambda b: b.batch_size)
+        resume=resume, count=lambda b: b.batch_size, data_fingerprint=fingerprint,
+        allow_extend=allow_extend)
     model.eval().save(out / "first_stage")
     return model
 
@@ -234,7 +241,7 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: Train
                indices: Sequence[int] | None = None, progress: bool = True,
                resume: bool = True, val_indices: Sequence[int] | None = None,
                stop_after_epochs: int | None = None, convention: str = "argoverse",
-               k: int | None = None) -> TRNet:
+               k: int | None = None, allow_extend: bool = False) -> nn.Module:
     """Train a head (``hcfg``: a :class:`TRNetConfig`, or a SmartRefine config) on cached
     proposals (the first stage never runs) and keep its best epoch on validation; the head goes
     to ``out_dir/trnet``.
@@ -245,6 +252,8 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: Train
     scored by validation minFDE at the headline ``k`` (default ``min(6, M)``) in ``convention``;
     the best is kept, so the head is never worse than the identity on validation.
     ``out_dir/trnet/selection.json`` records the kept epoch and the validation curve.
+    A resume must be the same run (cache content, split, head and training config; see
+    :func:`trnet.train.fit`); ``allow_extend`` lets it run more epochs on purpose.
     """
     from trnet.heads import build_head, load_head
 
@@ -278,7 +287,7 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: Train
         head.eval()
         selection = {"k": k, "convention": convention, "val_scenes": len(val),
                      "curve": [{"epoch": 0, **validate(head)}], "kept_epoch": 0}
-        head.save_pretrained(best_dir)
+        _save_head(head, best_dir, cache)
         atomic_write_text(curve_path, json.dumps(selection, indent=2) + "\n")
 
     def on_epoch_end(epoch: int, m: nn.Module) -> dict:
@@ -289,21 +298,34 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: Train
         best = min(curve, key=lambda r: r["val_minFDE"])
         curve.append(rec)
         if rec["val_minFDE"] < best["val_minFDE"]:
-            _unwrap(m).save_pretrained(best_dir)
+            _save_head(_unwrap(m), best_dir, cache)
             selection["kept_epoch"] = epoch + 1
         atomic_write_text(curve_path, json.dumps(selection, indent=2) + "\n")
         return {k_: v for k_, v in rec.items() if k_ != "epoch"}
 
     steps = math.ceil(len(idx) / tcfg.batch_size)
+    fp = cache.fingerprint  # the same run only: the same cache, split and head config
+    fingerprint = None if fp is None else hashlib.sha256(json.dumps(
+        {"cache": fp, "fit": idx, "val": val, "head": hcfg.to_dict()},
+        sort_keys=True).encode()).hexdigest()
     fit(head, loss, batches, steps, out / "trnet_train", tcfg, progress=progress, resume=resume,
         on_epoch_end=on_epoch_end, count=lambda b: b.proposals.batch_size,
-        stop_after_epochs=stop_after_epochs)
+        stop_after_epochs=stop_after_epochs, data_fingerprint=fingerprint,
+        allow_extend=allow_extend)
     if val:
         head = load_head(best_dir)
-    head.eval().save_pretrained(out / "trnet")
+    _save_head(head.eval(), out / "trnet", cache)
     if val:
         atomic_write_text(out / "trnet" / "selection.json", json.dumps(selection, indent=2) + "\n")
     return head
+
+
+def _save_head(head: nn.Module, directory: Path, cache: ProposalCache) -> None:
+    """``save_pretrained`` with the cache's provenance where the head records one (TRNet)."""
+    if isinstance(head, TRNet):
+        head.save_pretrained(directory, provenance=cache.provenance)
+    else:
+        head.save_pretrained(directory)  # type: ignore[operator]
 
 
 def _unwrap(m: nn.Module) -> nn.Module:

@@ -312,7 +312,7 @@ class TRNet(nn.Module):
     # --- public ------------------------------------------------------------------------------
     def forward(self, proposals: Proposals, scene: SceneContext | None = None) -> Refined:
         cfg = self.config
-        proposals.validate()
+        proposals.validate(dtype=next(self.parameters()).dtype)
         self._check_sizes(proposals)
         B, N, M, F, _ = proposals.trajectories.shape
         if scene is None:
