@@ -105,7 +105,9 @@ def main() -> None:
             "val_identity_minFDE": sel["curve"][0]["val_first_stage_minFDE"]}
         print(f"{name}: kept epoch {sel['kept_epoch']}, validation minFDE{ks[0]} "
               f"{results['selection'][name]['val_minFDE']:.4f}", flush=True)
-    pairs = [("legacy", n) for n in heads if n != "legacy" and "legacy" in heads]
+    # against today's head, and against the one-stage identity head (what a cascade adds)
+    pairs = [(base, n) for base in ("legacy", "identity") if base in heads
+             for n in heads if n not in ("legacy", base)]
     per_head, results["paired"] = jobs.evaluate_heads(heads, cache, held, args.convention, ks,
                                                       pairs=pairs)
     results["heads"] = per_head
