@@ -192,3 +192,21 @@ def test_a_head_saved_before_the_cascade_loads(tmp_path):
     with torch.no_grad():  # the file holds float32 weights
         assert torch.allclose(loaded(p, s).trajectories, new.float().double()(p, s).trajectories,
                               atol=1e-9)
+
+
+def test_validate_catches_the_common_frame_mistakes():
+    """Degrees for radians, agent-frame trajectories, and [B,N,F,M,2] for [B,N,M,F,2] get an
+    error that names the field and suggests the fix."""
+    p, s = random_inputs(seed=9, M=3, F=8, spread=200.0)
+    p.validate()
+    with pytest.raises(ValueError, match=r"Proposals.headings.*deg2rad"):
+        p.replace(headings=torch.rad2deg(p.headings) + 400.0).validate()
+    local = p.trajectories - p.origins[:, :, None, None]  # relative to each agent
+    far = p.origins.norm(dim=-1)[p.target_mask].max()
+    assert far > 50.0  # the check below is not vacuous
+    with pytest.raises(ValueError, match=r"Proposals.trajectories.*scene frame"):
+        p.replace(trajectories=local).validate()
+    p.replace(trajectories=local).validate(max_first_step=None)  # opted out
+    swapped = random_inputs(seed=9, M=3, F=4)[0]
+    with pytest.raises(ValueError, match=r"Proposals.trajectories.*transpose\(2, 3\)"):
+        swapped.replace(trajectories=swapped.trajectories.transpose(2, 3)).validate()

@@ -10,12 +10,15 @@ changes a result.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field, fields
 
 import torch
 from torch import Tensor
 
+# A target's first future waypoint is at most one step away: 50 m covers 100 m/s at 2 Hz.
+MAX_FIRST_STEP = 50.0
 SCORE_SUM_TOLERANCE = 1e-3
 FLOAT_DTYPES = (torch.float32, torch.float64)  # what Proposals and SceneContext may hold
 
@@ -120,8 +123,14 @@ class Proposals:
         return int(self.features.shape[-1])
 
     # --- checks ------------------------------------------------------------------------------
-    def validate(self, dtype: torch.dtype | None = None) -> Proposals:
+    def validate(self, dtype: torch.dtype | None = None,
+                 max_first_step: float | None = MAX_FIRST_STEP) -> Proposals:
         """Raise ``ValueError`` naming the field, the expected and the actual value.
+
+        Frame checks (the mistakes that otherwise only make training worse): headings must lie
+        in [-2π, 2π] (degrees are refused), and each target's first waypoint must lie within
+        ``max_first_step`` metres of its origin (trajectories in the agent's own frame, or
+        relative to it, are refused); ``max_first_step=None`` skips the second check.
 
         Dtype rule: the float fields are all float32 or all float64 (half precision, float16 or
         bfloat16, is refused: cast with ``.float()``); with ``dtype`` (a model's parameter
@@ -130,6 +139,11 @@ class Proposals:
         _check_shape("Proposals.trajectories", self.trajectories, [None, None, None, None, 2],
                      "float")
         B, N, M, F, _ = self.trajectories.shape
+        sm = tuple(getattr(self.scores, "shape", ()))
+        if len(sm) == 3 and sm[:2] == (B, N) and sm[2] != M and sm[2] == F:
+            _fail("Proposals.trajectories", f"[B,N,M,F,2] with M={sm[2]} modes (from scores)",
+                  f"shape {list(self.trajectories.shape)}",
+                  "modes and steps look swapped: pass trajectories.transpose(2, 3)")
         _check_shape("Proposals.scores", self.scores, [B, N, M], "float")
         _check_shape("Proposals.features", self.features, [B, N, M, None], "float")
         _check_shape("Proposals.origins", self.origins, [B, N, 2], "float")
@@ -150,6 +164,7 @@ class Proposals:
         _check_finite("Proposals.features", self.features, valid)
         _check_finite("Proposals.origins", self.origins, valid)
         _check_finite("Proposals.headings", self.headings, valid)
+        self._check_frames(max_first_step)
         s = self.scores.detach()[valid]
         if s.numel():
             lo, hi = float(s.min()), float(s.max())
@@ -162,6 +177,27 @@ class Proposals:
                       f"a row off by {err:.4g}",
                       "pass probabilities, not logits: apply softmax over the M modes")
         return self
+
+    def _check_frames(self, max_first_step: float | None) -> None:
+        valid, tm = self.agent_mask, self.target_mask
+        assert valid is not None and tm is not None
+        h = self.headings.detach()[valid]
+        if h.numel() and float(h.abs().max()) > 2 * math.pi + 1e-6:
+            _fail("Proposals.headings", "radians in [-2π, 2π]",
+                  f"a heading of {float(h.abs().max()):.4g}",
+                  "headings look like degrees: pass torch.deg2rad(headings)")
+        if max_first_step is None or not bool(tm.any()):
+            return
+        first = self.trajectories.detach()[tm][:, :, 0]  # [T,M,2]
+        gap = (first - self.origins.detach()[tm][:, None]).norm(dim=-1)
+        worst = float(gap.max())
+        if worst > max_first_step:
+            _fail("Proposals.trajectories", f"each target's first waypoint within "
+                  f"{max_first_step:g} m of its origin (max_first_step)",
+                  f"a first waypoint {worst:.4g} m away",
+                  "trajectories must be in the scene frame, like origins; agent-frame or "
+                  "origin-relative trajectories need to_scene first (or pass a larger "
+                  "max_first_step for very coarse time steps)")
 
     def _check_dtypes(self, dtype: torch.dtype | None) -> None:
         want = self.trajectories.dtype if dtype is None else dtype
