@@ -54,6 +54,9 @@ ADAPTER_HELP = ("the first stage: a bundled name (baseline, cv, hivt, pgp), or y
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trnet", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
+    from trnet import __version__
+
+    parser.add_argument("--version", action="version", version=f"trnet {__version__}")
     parser.add_argument("--debug", action="store_true",
                         help="show the traceback of an error (also accepted after the command)")
     sub = parser.add_subparsers(dest="command", required=True)
