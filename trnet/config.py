@@ -13,10 +13,12 @@ from trnet.point_types import NUM_POINT_TYPES
 
 
 SCORE_HEADS = ("concat", "per_mode")
+ATTENTION_MODES = ("edges", "dense")
 # Fields added after heads were first shipped: a saved config without them is read with the
 # behaviour it was trained with.
 LEGACY_DEFAULTS: dict[str, Any] = {"identity_init": False, "score_head": "concat",
-                                   "num_stages": 1, "stage_loss_weights": None}
+                                   "num_stages": 1, "stage_loss_weights": None,
+                                   "attention": "edges"}
 
 
 def _non_negative(name: str, v: Any) -> float:
@@ -92,6 +94,25 @@ class TRNetConfig:
             stage has its own weights and loss term.
         tube_radius: one value, or one per stage (so later stages can narrow the tube).
         stage_loss_weights: the weight of each stage's loss term (default 1 each).
+
+    Deployment and memory (issues 15 and 13):
+        attention: ``"edges"`` (default): attention over exact, data-dependent edge lists (every
+            point of a tube, every grouped proposal). ``"dense"``: a static-shape mode for
+            export: each proposal keeps its ``tube_k`` nearest tube points and its ``group_k``
+            nearest grouped neighbour proposals, padded with masks (:mod:`trnet.dense`). Both
+            use the same weights, so a head trained in one mode runs in the other; when no tube
+            or group exceeds its cap (and no target has more than ``tube_candidates``
+            candidate points) they agree to float rounding, otherwise dense equals edges with
+            ``max_tube_points=tube_k`` (and the nearest ``group_k`` grouped proposals).
+        tube_k: ``K``, tube points kept per proposal in the dense mode.
+        group_k: ``G``, grouped neighbour proposals kept per proposal in the dense mode.
+        tube_candidates: ``P``, candidate points kept per target (by a lower bound of their
+            distance, over all modes) before the exact distances; ``None``: ``2 * tube_k``.
+        memory_budget_mb: the forward pass refines its targets in chunks whose estimated
+            working memory stays under this many MiB (``None``: all targets at once). The
+            estimate is exact in the dense mode, and assumes tubes of at most 10% of the map
+            (or ``max_tube_points``) in the edge mode. It bounds inference; in training the
+            autograd graph keeps every chunk.
     """
 
     feature_dim: int
@@ -117,10 +138,16 @@ class TRNetConfig:
     score_head: str = "concat"
     num_stages: int = 1
     stage_loss_weights: list[float] | None = None
+    attention: str = "edges"
+    tube_k: int = 64
+    group_k: int = 48
+    tube_candidates: int | None = None
+    memory_budget_mb: float | None = 1024.0
 
     def __post_init__(self) -> None:
         for name in ("feature_dim", "num_modes", "horizon", "d_model", "num_heads",
-                     "num_point_types", "neighbour_samples", "num_stages"):
+                     "num_point_types", "neighbour_samples", "num_stages", "tube_k",
+                     "group_k"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TRNetConfig.{name}: expected a positive int, got {v!r}")
@@ -129,6 +156,19 @@ class TRNetConfig:
                                                  self.max_tube_points < 1):
             raise ValueError(f"TRNetConfig.max_tube_points: expected a positive int or None, got "
                              f"{self.max_tube_points!r}")
+        if self.attention not in ATTENTION_MODES:
+            raise ValueError(f"TRNetConfig.attention: expected one of {ATTENTION_MODES}, got "
+                             f"{self.attention!r}")
+        if self.tube_candidates is not None and (
+                isinstance(self.tube_candidates, bool) or not isinstance(self.tube_candidates, int)
+                or self.tube_candidates < self.tube_k):
+            raise ValueError(f"TRNetConfig.tube_candidates: expected None or an int >= tube_k="
+                             f"{self.tube_k}, got {self.tube_candidates!r}")
+        if self.memory_budget_mb is not None:
+            if _non_negative("TRNetConfig.memory_budget_mb", self.memory_budget_mb) == 0:
+                raise ValueError("TRNetConfig.memory_budget_mb: expected a number > 0 or None, "
+                                 "got 0")
+            self.memory_budget_mb = float(self.memory_budget_mb)
         if self.d_model % self.num_heads:
             raise ValueError(f"TRNetConfig.d_model: expected a multiple of num_heads="
                              f"{self.num_heads}, got {self.d_model}")
@@ -161,6 +201,10 @@ class TRNetConfig:
     def stage_tube_radius(self, stage: int) -> float:
         r = self.tube_radius
         return float(r[stage]) if isinstance(r, list) else float(r)
+
+    def num_tube_candidates(self) -> int:
+        """``P`` of the dense mode."""
+        return 2 * self.tube_k if self.tube_candidates is None else self.tube_candidates
 
     def stage_loss_weight(self, stage: int) -> float:
         w = self.stage_loss_weights

@@ -27,6 +27,7 @@ import torch.nn.functional as Fn
 from einops import rearrange
 from torch import Tensor, nn
 
+from trnet import dense
 from trnet.config import TRNetConfig
 from trnet.ops import _tube_mask_grouped, edge_attention, group_mask_targets
 from trnet.types import Proposals, Refined, SceneContext
@@ -92,7 +93,18 @@ class GatedCrossAttention(nn.Module):
         q = rearrange(self.lin_q(f)[query_index], "e (h c) -> e h c", h=h)
         attn, _ = edge_attention(q, rearrange(k, "e (h c) -> e h c", h=h),
                                  rearrange(v, "e (h c) -> e h c", h=h), query_index, x.shape[0])
-        attn = rearrange(attn, "q h c -> q (h c)")
+        return self._update(x, f, rearrange(attn, "q h c -> q (h c)"))
+
+    def forward_dense(self, x: Tensor, parts: list[tuple[nn.Linear, nn.Linear, Tensor]],
+                      mask: Tensor) -> Tensor:
+        """``x [Q,d]``; keys/values ``sum_i lin_k(u_i)``/``sum_i lin_v(u_i)`` of ``u_i [Q,K,d_i]``
+        over the slots ``mask [Q,K]`` (:func:`trnet.dense.dense_attention`) -> ``[Q,d]``."""
+        f = self.norm_q(x)
+        q = rearrange(self.lin_q(f), "q (h c) -> q h c", h=self.heads)
+        attn = dense.dense_attention(q, parts, mask)
+        return self._update(x, f, rearrange(attn, "q h c -> q (h c)"))
+
+    def _update(self, x: Tensor, f: Tensor, attn: Tensor) -> Tensor:
         gate = torch.sigmoid(self.lin_input(f) + self.lin_hidden(attn))
         upd = gate * self.lin_gate(f) + (1 - gate) * attn
         x = x + self.drop1(self.out_proj(upd))
@@ -127,6 +139,16 @@ class TubeQuerySceneAttention(nn.Module):
             v = v + self.edge_v(edge_offset)
         return self.attn(x, k, v, edge_query)
 
+    def forward_dense(self, x: Tensor, pos: Tensor, types: Tensor, offset: Tensor | None,
+                      mask: Tensor) -> Tensor:
+        """``x [Q,d]``; per query's ``K`` slots: ``pos [Q,K,2]`` in the target's frame, ``types
+        [Q,K]``, ``offset [Q,K,3]``, ``mask [Q,K]``."""
+        psi = self.norm_kv(self.point_proj(pos) + self.type_embed(types))
+        parts = [(self.lin_k, self.lin_v, psi)]
+        if self.edge_features and offset is not None:
+            parts.append((self.edge_k, self.edge_v, offset))
+        return self.attn.forward_dense(x, parts, mask)
+
 
 class ProposalInteractionAttention(nn.Module):
     """PIA: each proposal attends to the neighbours' proposals grouped with it."""
@@ -150,6 +172,15 @@ class ProposalInteractionAttention(nn.Module):
             kv = kv + self.rel_embed(edge_rel)
         kv = self.norm_kv(kv)
         return self.attn(x, self.lin_k(kv), self.lin_v(kv), edge_query)
+
+    def forward_dense(self, x: Tensor, key_feat: Tensor, rel: Tensor | None,
+                      mask: Tensor) -> Tensor:
+        """``x [Q,d]``; per query's ``G`` slots: ``key_feat [Q,G,d]``, ``rel [Q,G,2S+2]``,
+        ``mask [Q,G]``."""
+        kv = key_feat
+        if self.relative and rel is not None:
+            kv = kv + self.rel_embed(rel)
+        return self.attn.forward_dense(x, [(self.lin_k, self.lin_v, self.norm_kv(kv))], mask)
 
 
 # --------------------------------------------------------------------------------------------
@@ -204,11 +235,13 @@ class RefinementStage(nn.Module):
 
     def forward(self, traj: Tensor, scores: Tensor, feats: Tensor, headings: Tensor,
                 am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor, rot: Tensor,
-                scene: SceneContext) -> tuple[Tensor, Tensor, Tensor]:
+                scene: SceneContext, attention: str | None = None
+                ) -> tuple[Tensor, Tensor, Tensor]:
         """``traj [B,N,M,F,2]``, ``scores [B,N,M]``, ``feats [B,N,M,D]``, ``headings``/``am``
         ``[B,N]`` (padding zeroed); the targets ``b_idx, n_idx [T]`` with their frames ``o [T,2]``,
-        ``rot [T,2,2]``."""
+        ``rot [T,2,2]``. ``attention``: ``"edges"`` or ``"dense"`` (default: the config's)."""
         cfg = self.config
+        dense_mode = (attention or cfg.attention) == "dense"
         M = traj.shape[2]
         own = traj[b_idx, n_idx]  # [T,M,F,2] scene frame
         own_local = to_local(own, o, rot)  # [T,M,F,2]
@@ -219,10 +252,15 @@ class RefinementStage(nn.Module):
         xq = rearrange(x, "t m d -> (t m) d")
 
         t_feat = xq
-        if cfg.use_tqsa:
+        if cfg.use_tqsa and dense_mode:
+            t_feat = self.tqsa.forward_dense(xq, *self._tube_slots(own, o, rot, b_idx, scene))
+        elif cfg.use_tqsa:
             t_feat = self.tqsa(xq, *self._tube_edges(own, o, rot, b_idx, scene))
         p_feat = xq
-        if cfg.use_pia:
+        if cfg.use_pia and dense_mode:
+            p_feat = self._pia_dense(xq, own, traj, scores, feats, headings, am, b_idx, n_idx, o,
+                                     rot)
+        elif cfg.use_pia:
             p_feat = self._pia(xq, traj, scores, feats, headings, am, b_idx, n_idx, o, rot)
 
         joint = rearrange(torch.cat([t_feat, p_feat], -1), "(t m) d -> t m d", m=M)
@@ -270,6 +308,60 @@ class RefinementStage(nn.Module):
             near_local = torch.einsum("ei,eij->ej", rel[ar, nearest], rot[e_t])
             offset = torch.cat([near_local, dmin[:, None]], -1) / max(radius, 1.0)
         return pair_pos, pair_type, edge_pair, query, offset
+
+    def _tube_slots(self, own: Tensor, o: Tensor, rot: Tensor, b_idx: Tensor,
+                    scene: SceneContext) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
+        """The dense mode's tube: each proposal's ``K`` nearest points in its tube.
+
+        Returns, per query ``(t, m)`` and slot: ``pos [T*M,K,2]`` (the point in the target's
+        frame), ``types [T*M,K]``, ``offset [T*M,K,3]`` (as in :meth:`_tube_edges`) and ``mask
+        [T*M,K]``; empty slots hold zeros."""
+        cfg = self.config
+        T, M, F, _ = own.shape
+        radius = self.tube_radius
+        rel_pts = scene.points[b_idx] - o[:, None]  # [T,L,2], scene axes around the target
+        rel_own = own.detach() - o[:, None, None]
+        index, valid, dist, nearest = dense.nearest_tube_points(
+            rel_own.detach(), rel_pts.detach(), scene.point_mask[b_idx], radius, cfg.tube_k,
+            cfg.num_tube_candidates())
+        point = dense._gather_points(rel_pts, index)  # [T,M,K,2]
+        pos = torch.einsum("tmki,tij->tmkj", point, rot)
+        types = torch.gather(scene.point_types[b_idx].long(), 1, index.reshape(T, -1))
+        offset = None
+        if cfg.tube_edge_features:
+            wp = torch.gather(rel_own, 2, nearest[..., None].expand(-1, -1, -1, 2))  # [T,M,K,2]
+            near_local = torch.einsum("tmki,tij->tmkj", point - wp, rot)
+            offset = torch.cat([near_local, dist[..., None]], -1) / max(radius, 1.0)
+            offset = dense.flatten_slots(torch.where(valid[..., None], offset, 0.0))
+        pos = torch.where(valid[..., None], pos, 0.0)
+        types = torch.where(valid, types.reshape(T, M, -1), 0)
+        return (dense.flatten_slots(pos), dense.flatten_slots(types), offset,
+                dense.flatten_slots(valid))
+
+    def _pia_dense(self, xq: Tensor, own: Tensor, traj: Tensor, scores: Tensor, feats: Tensor,
+                   headings: Tensor, am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor,
+                   rot: Tensor) -> Tensor:
+        """The dense mode's PIA: each proposal's ``G`` nearest grouped neighbour proposals."""
+        cfg = self.config
+        B, N, M, F, _ = traj.shape
+        agent, mode, valid = dense.nearest_group_proposals(
+            own.detach(), traj.detach(), scores.detach(), am, b_idx, n_idx, cfg.group_distance,
+            cfg.group_min_score, cfg.group_k)  # [T,M,G]
+        eb = b_idx[:, None, None].expand_as(agent)
+        key_feat = self.key_proj(feats)[eb, agent, mode]  # [T,M,G,d]
+        rel = None
+        if cfg.relative_neighbours:
+            S = cfg.neighbour_samples
+            steps = torch.linspace(F - 1, 0, S, device=traj.device).round().long().flip(0)
+            nb = traj[:, :, :, steps][eb, agent, mode]  # [T,M,G,S,2]
+            nb_local = to_local(nb, o, rot) / max(cfg.group_distance, 1.0)
+            dh = headings[eb, agent] - headings[b_idx, n_idx][:, None, None]
+            rel = torch.cat([rearrange(nb_local, "t m g s c -> t m g (s c)"), dh.cos()[..., None],
+                             dh.sin()[..., None]], -1)
+            rel = dense.flatten_slots(torch.where(valid[..., None], rel, 0.0))
+        key_feat = torch.where(valid[..., None], key_feat, 0.0)
+        return self.pia.forward_dense(xq, dense.flatten_slots(key_feat), rel,
+                                      dense.flatten_slots(valid))
 
     def _pia(self, xq: Tensor, traj: Tensor, scores: Tensor, feats: Tensor, headings: Tensor,
              am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor, rot: Tensor) -> Tensor:
@@ -333,8 +425,8 @@ class TRNet(nn.Module):
         for k, stage in enumerate(self.stages):
             if k:  # the cascade: refine the previous stage's output, without its gradient
                 traj, scores = outputs[-1].trajectories.detach(), outputs[-1].scores.detach()
-            loc, scale, logits_t = stage(traj, scores, feats, headings, am, b_idx, n_idx, o, rot,
-                                         scene)
+            loc, scale, logits_t = self._refine_in_chunks(
+                stage, traj, scores, feats, headings, am, b_idx, n_idx, o, rot, scene)
             # Scatter the targets back into [B,N,...]; non-targets keep their proposals.
             out_traj = traj.clone()
             out_traj[b_idx, n_idx] = to_scene(loc, o, rot)
@@ -435,6 +527,30 @@ class TRNet(nn.Module):
         return load_head(directory, map_location=map_location)
 
     # --- internals ---------------------------------------------------------------------------
+    def target_chunk(self, num_agents: int, num_points: int) -> int | None:
+        """How many targets one chunk refines under ``memory_budget_mb`` (``None``: all)."""
+        budget = self.config.memory_budget_mb
+        if budget is None:
+            return None
+        per_target = target_bytes(self.config, num_agents, num_points)
+        return max(1, int(budget * 2**20 // per_target))
+
+    def _refine_in_chunks(self, stage: RefinementStage, traj: Tensor, scores: Tensor,
+                          feats: Tensor, headings: Tensor, am: Tensor, b_idx: Tensor,
+                          n_idx: Tensor, o: Tensor, rot: Tensor, scene: SceneContext
+                          ) -> tuple[Tensor, Tensor, Tensor]:
+        """``stage`` on the ``T`` targets, ``target_chunk`` at a time. Exact: within a stage a
+        target's output depends on every agent's input, never on another target's output."""
+        T = b_idx.shape[0]
+        chunk = self.target_chunk(traj.shape[1], scene.num_points)
+        if chunk is None or T <= chunk:
+            return stage(traj, scores, feats, headings, am, b_idx, n_idx, o, rot, scene)
+        parts = [stage(traj, scores, feats, headings, am, b_idx[i:i + chunk],
+                       n_idx[i:i + chunk], o[i:i + chunk], rot[i:i + chunk], scene)
+                 for i in range(0, T, chunk)]
+        loc, scale, logits = (torch.cat(x, 0) for x in zip(*parts))
+        return loc, scale, logits
+
     def _check_sizes(self, p: Proposals) -> None:
         cfg = self.config
         for name, got, want in (("features.shape[-1] (D)", p.feature_dim, cfg.feature_dim),
@@ -455,6 +571,28 @@ def upgrade_state_dict(state: dict[str, Tensor]) -> dict[str, Tensor]:
             k = "cls_head.net." + k[len("cls_head."):]
         out["stages.0." + k] = v
     return out
+
+
+# Assumed share of the map inside one uncapped tube, and of the neighbour proposals grouped with
+# one proposal, for the edge mode's memory estimate (the dense mode's caps are exact).
+EDGE_FILL = 0.1
+
+
+def target_bytes(cfg: TRNetConfig, num_agents: int, num_points: int) -> int:
+    """Estimated working memory (bytes) of refining one target in one stage, with ``N`` agents
+    and ``L`` map points in its scene: the per-target temporaries of the tube, the group and the
+    attention, counted from the shapes the code builds (float32)."""
+    N, L, M, F, d = num_agents, num_points, cfg.num_modes, cfg.horizon, cfg.d_model
+    if cfg.attention == "dense":
+        P, K, G = cfg.num_tube_candidates(), cfg.tube_k, cfg.group_k
+        tube = 40 * (L + P) + 32 * M * P + 20 * M * K * d
+        group = 20 * M * N * M + 40 * M * G * d
+    else:
+        cap = L if cfg.max_tube_points is None else min(L, cfg.max_tube_points)
+        fill = EDGE_FILL if cfg.max_tube_points is None else 1.0
+        tube = (M + 64) * L + int(M * cap * fill) * (28 * d + 12 * F + 64)
+        group = 2 * M * N * M + int(M * N * M * EDGE_FILL) * 40 * d
+    return tube + group + 64 * M * d
 
 
 def _rank_within(group: Tensor, value: Tensor, num_groups: int) -> Tensor:
