@@ -319,14 +319,17 @@ class RefinementStage(nn.Module):
         cfg = self.config
         T, M, F, _ = own.shape
         radius = self.tube_radius
-        rel_pts = scene.points[b_idx] - o[:, None]  # [T,L,2], scene axes around the target
+        # one padded point, so that an empty slot's index 0 exists even in a scene with no map
+        pmask = dense._pad(scene.point_mask[b_idx], 1, 1, False)  # [T,L+1]
+        rel_pts = dense._pad(scene.points[b_idx] - o[:, None], 1, 1, 0.0)  # target-centred
+        rel_pts = torch.where(pmask[..., None], rel_pts, 0.0)
+        types = dense._pad(scene.point_types[b_idx].long(), 1, 1, 0)
         rel_own = own.detach() - o[:, None, None]
         index, valid, dist, nearest = dense.nearest_tube_points(
-            rel_own.detach(), rel_pts.detach(), scene.point_mask[b_idx], radius, cfg.tube_k,
-            cfg.num_tube_candidates())
+            rel_own, rel_pts.detach(), pmask, radius, cfg.tube_k, cfg.num_tube_candidates())
         point = dense._gather_points(rel_pts, index)  # [T,M,K,2]
         pos = torch.einsum("tmki,tij->tmkj", point, rot)
-        types = torch.gather(scene.point_types[b_idx].long(), 1, index.reshape(T, -1))
+        types = torch.gather(types, 1, index.reshape(T, -1))
         offset = None
         if cfg.tube_edge_features:
             wp = torch.gather(rel_own, 2, nearest[..., None].expand(-1, -1, -1, 2))  # [T,M,K,2]
