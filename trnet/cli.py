@@ -7,7 +7,8 @@
     trnet train --cache CACHE --out DIR       a TRNet head on frozen, cached proposals
     trnet eval --adapter NAME --weights DIR --data SPEC [--map SPEC] --json OUT.json
     trnet eval --cache CACHE --head DIR --json OUT.json
-    trnet bench [--quick]
+    trnet bench [--quick] [--latency]
+    trnet export --head DIR --out FILE [--preset av1|nuscenes]   a .pt2 program and ONNX file
 
 Data specs: ``av1:DIR``, ``av2:DIR``, ``scenarionet:DIR``, ``sim:DIR``, ``scenes:DIR``; map spec
 ``navmap:MAPDIR``. ``--split`` picks ``train``, ``heldout`` or ``all`` scenes: Argoverse 1 uses
@@ -103,6 +104,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--head", default=None, help="a TRNet folder (trnet.safetensors + config)")
     p.add_argument("--no-core", action="store_true", help="skip the tube and TRNet benchmarks")
     p.set_defaults(func=cmd_bench)
+
+    p = sub.add_parser("export", help="a head as a torch.export program (.pt2) and ONNX file")
+    p.add_argument("--head", required=True, help="a folder from save_pretrained")
+    p.add_argument("--out", required=True, help="FILE: writes FILE.pt2 and FILE.onnx")
+    p.add_argument("--preset", default=None, choices=("av1", "nuscenes"),
+                   help="dense-mode caps measured for that dataset (default: the head's)")
+    p.add_argument("--tube-k", type=int, default=None)
+    p.add_argument("--group-k", type=int, default=None)
+    p.add_argument("--tube-candidates", type=int, default=None)
+    p.add_argument("--no-onnx", action="store_true", help="only the .pt2 program")
+    p.set_defaults(func=cmd_export)
 
     try:
         from trnet.data.cli import add_data_parser
@@ -238,7 +250,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
                              "save_pretrained); without a head there is nothing to compare")
         cache = ProposalCache(args.cache)
         head = TRNet.from_pretrained(args.head)
-        result = jobs.evaluate_cache(head, cache, convention=args.convention, ks=ks)
+        result = jobs.evaluate_cache(head, cache, convention=args.convention, ks=ks,
+                                     batch_size=args.batch_size)
     else:
         if not args.data or not (args.weights or args.adapter == "cv"):
             raise ValueError("trnet eval: expected --weights DIR --data SPEC, --adapter cv "
@@ -268,6 +281,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise SystemExit("trnet bench: --cache and --head go together")
     bench.run(quick=args.quick, json_path=args.json, hivt=args.hivt, cache=args.cache,
               head=args.head, core=not args.no_core)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from trnet.export import export
+
+    paths = export(args.head, args.out, onnx=not args.no_onnx, preset=args.preset,
+                   tube_k=args.tube_k, group_k=args.group_k,
+                   tube_candidates=args.tube_candidates)
+    for path in paths.values():
+        print(f"wrote {path}")
     return 0
 
 
