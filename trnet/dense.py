@@ -88,7 +88,7 @@ def nearest_waypoint(traj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
 def _gather_points(points: Tensor, index: Tensor) -> Tensor:
     """``points [T,L,C]``, ``index [T,...]`` into ``L`` -> ``[T,...,C]``."""
     T, C = points.shape[0], points.shape[-1]
-    flat = index.reshape(T, -1)
+    flat = index.flatten(1)
     out = torch.gather(points, 1, flat[..., None].expand(-1, -1, C))
     return out.reshape(*index.shape, C)
 

@@ -101,7 +101,8 @@ def example_inputs(head: TRNet | DeployableHead, B: int = 2, N: int = 5, L: int 
                           extent=40.0)
     s = random_scene(B, L, seed=seed + 1, extent=60.0)
     s = SceneContext(s.points, s.point_types % cfg.num_point_types, s.point_mask)
-    return graph_inputs(p, s)
+    # distinct tensors: torch.export would merge aliased inputs (target_mask is agent_mask)
+    return tuple(t.clone() for t in graph_inputs(p, s))
 
 
 def dynamic_shapes() -> dict[str, dict[int, Any]]:

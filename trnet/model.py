@@ -329,7 +329,7 @@ class RefinementStage(nn.Module):
             rel_own, rel_pts.detach(), pmask, radius, cfg.tube_k, cfg.num_tube_candidates())
         point = dense._gather_points(rel_pts, index)  # [T,M,K,2]
         pos = torch.einsum("tmki,tij->tmkj", point, rot)
-        types = torch.gather(types, 1, index.reshape(T, -1))
+        types = torch.gather(types, 1, index.flatten(1))
         offset = None
         if cfg.tube_edge_features:
             wp = torch.gather(rel_own, 2, nearest[..., None].expand(-1, -1, -1, 2))  # [T,M,K,2]
@@ -337,7 +337,7 @@ class RefinementStage(nn.Module):
             offset = torch.cat([near_local, dist[..., None]], -1) / max(radius, 1.0)
             offset = dense.flatten_slots(torch.where(valid[..., None], offset, 0.0))
         pos = torch.where(valid[..., None], pos, 0.0)
-        types = torch.where(valid, types.reshape(T, M, -1), 0)
+        types = torch.where(valid, types.reshape(valid.shape), 0)
         return (dense.flatten_slots(pos), dense.flatten_slots(types), offset,
                 dense.flatten_slots(valid))
 

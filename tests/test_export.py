@@ -1,0 +1,162 @@
+"""Issue 15 §2: the exported program and the ONNX file reproduce the eager head (synthetic scenes
+of several sizes, and real AV1 / nuScenes batches when ../shared/data is there)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import pytest
+import torch
+from helpers import perturb
+
+from trnet import TRNet, TRNetConfig
+from trnet.export import (DeployableHead, OnnxHead, example_inputs, export, graph_inputs,
+                          load_program)
+from trnet.types import Proposals, SceneContext
+
+REPO = Path(__file__).resolve().parents[1]
+TOL = dict(atol=1e-5, rtol=1e-6)  # float32 at the tens of metres of a batch frame
+pytest.importorskip("onnxruntime")
+pytest.importorskip("onnxscript")
+
+
+def close(a, b):
+    return all(torch.allclose(x.float(), y.float(), **TOL) for x, y in zip(a, b))
+
+
+def max_diff(a, b) -> float:
+    return max(float((x.float() - y.float()).abs().max()) for x, y in zip(a, b))
+
+
+def eager(head: TRNet, inputs) -> tuple[torch.Tensor, ...]:
+    """The eager head on the graph's inputs, its outputs in the graph's order."""
+    (traj, scores, feats, origins, headings, am, tm, pts, types, pm) = inputs
+    p = Proposals(traj, scores, feats, origins, headings, am, tm & am)
+    with torch.no_grad():
+        r = head.eval()(p, SceneContext(pts, types, pm))
+    return r.trajectories, r.scales, r.logits, r.scores
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    torch.manual_seed(0)
+    cfg = TRNetConfig(16, 3, 8, d_model=32, num_heads=4, tube_radius=[8.0, 5.0], num_stages=2,
+                      group_distance=6.0, attention="dense", tube_k=12, group_k=6,
+                      tube_candidates=24)
+    head = perturb(TRNet(cfg)).eval()
+    paths = export(head, tmp_path_factory.mktemp("export") / "head.pt2")
+    return head, paths
+
+
+@pytest.mark.parametrize("B,N,L", [(2, 5, 64), (1, 1, 1), (1, 9, 300), (3, 2, 7)])
+def test_program_and_onnx_reproduce_the_eager_head(exported, B, N, L):
+    head, paths = exported
+    x = list(example_inputs(head, B=B, N=N, L=L, seed=B * 100 + N))
+    x[6] = torch.rand(B, N, generator=torch.Generator().manual_seed(N)) < 0.6  # some targets
+    x[5] = x[5].clone()
+    x[5][-1, -1] = N == 1  # a padded agent (unless it is the only one)
+    x[9] = x[9].clone()
+    x[9][:, -1] = L == 1  # a padded point
+    want = eager(head, x)
+    got_program = load_program(paths["program"])(*x)
+    got_onnx = OnnxHead(paths["onnx"])(*x)
+    assert close(want, got_program), max_diff(want, got_program)
+    assert close(want, got_onnx), max_diff(want, got_onnx)
+    keep = ~(x[6] & x[5])  # non-targets pass through, padded agents come back zeroed
+    passed = torch.where(x[5][..., None, None, None], x[0], 0.0)
+    assert torch.equal(got_program[0][keep], passed[keep])
+
+
+def test_deployable_head_runs_an_edge_mode_head_in_the_dense_mode():
+    torch.manual_seed(1)
+    head = perturb(TRNet(TRNetConfig(16, 3, 8, d_model=32, num_heads=4, tube_radius=8.0)))
+    module = DeployableHead(head, tube_k=64, group_k=16, tube_candidates=64)
+    assert module.config.attention == "dense" and head.config.attention == "edges"
+    x = example_inputs(head, B=2, N=4, L=60)
+    with torch.no_grad():
+        assert close(eager(head, x), module(*x))  # nothing truncated at these caps
+
+
+def test_cli_export_writes_the_program(tmp_path):
+    from trnet.cli import main
+
+    torch.manual_seed(2)
+    TRNet(TRNetConfig(16, 3, 8, d_model=32, num_heads=4)).save_pretrained(tmp_path / "h")
+    assert main(["export", "--head", str(tmp_path / "h"), "--out", str(tmp_path / "out"),
+                 "--tube-k", "8", "--group-k", "4", "--no-onnx"]) == 0
+    program = load_program(tmp_path / "out.pt2")
+    x = example_inputs(TRNet.from_pretrained(tmp_path / "h"), B=1, N=3, L=20)
+    assert all(torch.isfinite(y).all() for y in program(*x))
+
+
+# --------------------------------------------------------------------------------------------
+# Real batches: the committed example heads
+# --------------------------------------------------------------------------------------------
+def caps_without_truncation(head: TRNet, p: Proposals, scene: SceneContext) -> dict:
+    """Dense caps at which nothing of this batch is truncated (every agent a target)."""
+    from trnet.neighbour_stats import neighbour_sizes
+
+    sizes = neighbour_sizes(head.config, p, scene, all_agents=True)
+    return {"tube_k": max(1, int(sizes["tube"].max())), "group_k": max(1, int(sizes["group"].max())),
+            "tube_candidates": max(int(sizes["tube"].max()), int(sizes["candidates"].max()), 1)}
+
+
+def check_real_batch(head: TRNet, p: Proposals, scene: SceneContext, tmp_path: Path) -> dict:
+    caps = caps_without_truncation(head, p, scene)
+    if head.config.max_tube_points is not None:  # dense with K = max_tube_points is that head
+        caps["tube_k"] = head.config.max_tube_points
+        caps["tube_candidates"] = max(caps["tube_candidates"], caps["tube_k"])
+    paths = export(head, tmp_path / "real.pt2", **caps)
+    program, onnx = load_program(paths["program"]), OnnxHead(paths["onnx"])
+    report = {"caps": caps}
+    for name, tm in (("targets", p.target_mask), ("all_agents", p.agent_mask)):
+        x = graph_inputs(p.replace(target_mask=tm), scene)
+        want = eager(head, x)  # the committed head as it is (edge lists)
+        a, b = program(*x), onnx(*x)
+        report[name] = {"program": max_diff(want, a), "onnx": max_diff(want, b)}
+        assert close(want, a) and close(want, b), report
+    return report
+
+
+@pytest.mark.slow  # two exports of a full-size head: minutes on a loaded CPU
+def test_exported_hivt_head_reproduces_it_on_real_av1_batches(shared_data, tmp_path):
+    from trnet import jobs
+    from trnet.cache import ProposalCache
+    from trnet.data.sources import load_scenes
+
+    weights = REPO / "examples" / "hivt" / "weights"
+    first = jobs.load_first_stage("hivt", weights / "first_stage")
+    scenes, _ = load_scenes(f"av1:{shared_data / 'av1'}", f"navmap:{shared_data / 'av1-navmap'}",
+                            limit=3, progress=False)
+    jobs.build_cache(first, scenes, tmp_path / "cache", batch_size=3, progress=False)
+    batch = next(ProposalCache(tmp_path / "cache").batches(3))
+    head = TRNet.from_pretrained(weights / "trnet")
+    report = check_real_batch(head, batch.proposals, batch.scene, tmp_path)
+    (tmp_path / "report.json").write_text(json.dumps(report))
+
+
+@pytest.mark.slow
+def test_exported_pgp_head_reproduces_it_on_real_nuscenes_batches(shared_data, tmp_path):
+    from trnet import jobs
+    from trnet.cache import ProposalCache
+    from trnet.data.sources import load_scenes
+
+    weights = REPO / "examples" / "pgp" / "weights"
+    info = jobs.read_weights_info(weights)
+    first = jobs.load_first_stage("pgp", weights / "first_stage")
+    scenes, _ = load_scenes(f"scenarionet:{shared_data / 'scenarionet' / 'nuscenes_0'}",
+                            past=info["past"], future=info["future"], limit=1, progress=False)
+    scenes = scenes[:2]
+    jobs.build_cache(first, scenes, tmp_path / "cache", batch_size=2, progress=False)
+    batch = next(ProposalCache(tmp_path / "cache").batches(2))
+    head = TRNet.from_pretrained(weights / "trnet")
+    check_real_batch(head, batch.proposals, batch.scene, tmp_path)
+
+
+def test_presets_are_valid_configs():
+    from trnet.export import PRESETS
+
+    for caps in PRESETS.values():
+        dataclasses.replace(TRNetConfig(16, 3, 8), attention="dense", **caps)
