@@ -133,19 +133,24 @@ def test_group_slots_are_the_nearest_grouped_proposals(seed, k):
 
 def test_dense_attention_equals_projected_keys_and_values():
     g = torch.Generator().manual_seed(0)
-    Q, K, H, C, d = 5, 7, 2, 3, 4
-    lin_k, lin_v = torch.nn.Linear(d, H * C).double(), torch.nn.Linear(d, H * C).double()
-    q = torch.randn(Q, H, C, generator=g, dtype=torch.float64)
-    u = torch.randn(Q, K, d, generator=g, dtype=torch.float64)
-    mask = torch.rand(Q, K, generator=g) < 0.6
-    mask[0] = False  # a query without slots gets zero
-    got = dense.dense_attention(q, [(lin_k, lin_v, u)], mask)
-    k, v = lin_k(u).reshape(Q, K, H, C), lin_v(u).reshape(Q, K, H, C)
-    logits = torch.einsum("qhc,qkhc->qkh", q, k) / C ** 0.5
-    alpha = logits.masked_fill(~mask[..., None], -torch.inf).softmax(1).nan_to_num(0.0)
-    want = torch.einsum("qkh,qkhc->qhc", alpha, v)
+    T, M, P, H, C, d = 4, 3, 7, 2, 3, 4
+    lins = [(torch.nn.Linear(d, H * C).double(), torch.nn.Linear(d, H * C).double()),
+            (torch.nn.Linear(2, H * C, bias=False).double(),
+             torch.nn.Linear(2, H * C, bias=False).double())]
+    q = torch.randn(T, M, H, C, generator=g, dtype=torch.float64)
+    shared = torch.randn(T, P, d, generator=g, dtype=torch.float64)  # one per row
+    own = torch.randn(T, M, P, 2, generator=g, dtype=torch.float64)  # one per query
+    mask = torch.rand(T, M, P, generator=g) < 0.6
+    mask[0, 0] = False  # a query without slots gets zero
+    got = dense.dense_attention(q, [(*lins[0], shared), (*lins[1], own)], mask)
+    u = (shared[:, None].expand(-1, M, -1, -1), own)
+    k = sum(lk(x) for (lk, _), x in zip(lins, u)).reshape(T, M, P, H, C)
+    v = sum(lv(x) for (_, lv), x in zip(lins, u)).reshape(T, M, P, H, C)
+    logits = torch.einsum("tmhc,tmphc->tmph", q, k) / C ** 0.5
+    alpha = logits.masked_fill(~mask[..., None], -torch.inf).softmax(2).nan_to_num(0.0)
+    want = torch.einsum("tmph,tmphc->tmhc", alpha, v)
     assert torch.allclose(got, want, atol=1e-12)
-    assert got[0].abs().max() == 0
+    assert got[0, 0].abs().max() == 0
 
 
 def test_a_head_trained_dense_runs_as_edges():

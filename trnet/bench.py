@@ -212,9 +212,10 @@ def bench_cache(cache_dir: str, head_dir: str, batch_size: int = 32, max_batches
 
 def run(quick: bool = False, json_path: str | None = None, hivt: bool = False,
         cache: str | None = None, head: str | None = None, core: bool = True,
-        log=print) -> dict:
+        latency: bool = False, log=print) -> dict:
     """``core``: the tube and TRNet benchmarks; ``hivt``: HiVT-64 alone vs TwoStage(HiVT-64);
-    ``cache`` and ``head``: a head's throughput on cached proposals."""
+    ``cache`` and ``head``: a head's throughput on cached proposals; ``latency``: the p50/p99
+    table of :mod:`trnet.latency` (batch 1, one thread)."""
     torch.manual_seed(0)
     log(f"trnet bench (torch {torch.__version__}, {torch.get_num_threads()} threads)")
     results: dict = {"threads": torch.get_num_threads(), "torch": torch.__version__}
@@ -234,6 +235,12 @@ def run(quick: bool = False, json_path: str | None = None, hivt: bool = False,
     if cache and head:
         log("4. A TRNet head on cached proposals")
         results["cache"] = bench_cache(cache, head, log=log)
+    if latency:
+        from trnet import latency as latency_bench
+
+        log("5. Latency at batch 1, one CPU thread (p50 / p99 wall clock)")
+        results["latency"] = latency_bench.run(repeat=10 if quick else 50,
+                                               urban_repeat=3 if quick else 10, log=log)
     if json_path:
         Path(json_path).write_text(json.dumps(results, indent=2))
         log(f"wrote {json_path}")

@@ -103,6 +103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", default=None, help="with --head: a head's throughput on this cache")
     p.add_argument("--head", default=None, help="a TRNet folder (trnet.safetensors + config)")
     p.add_argument("--no-core", action="store_true", help="skip the tube and TRNet benchmarks")
+    p.add_argument("--latency", action="store_true",
+                   help="p50/p99 at batch 1, one thread: eager edges/dense, torch.compile, "
+                        ".pt2, onnxruntime (trnet bench --latency --no-core for that alone)")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("export", help="a head as a torch.export program (.pt2) and ONNX file")
@@ -280,7 +283,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if bool(args.cache) != bool(args.head):
         raise SystemExit("trnet bench: --cache and --head go together")
     bench.run(quick=args.quick, json_path=args.json, hivt=args.hivt, cache=args.cache,
-              head=args.head, core=not args.no_core)
+              head=args.head, core=not args.no_core, latency=args.latency)
     return 0
 
 

@@ -93,25 +93,17 @@ def _gather_points(points: Tensor, index: Tensor) -> Tensor:
     return out.reshape(*index.shape, C)
 
 
-def nearest_tube_points(traj: Tensor, points: Tensor, point_mask: Tensor, radius: float,
-                        k: int, candidates: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Each proposal's ``k`` nearest map points inside its tube.
+def tube_candidates(traj: Tensor, points: Tensor, point_mask: Tensor, radius: float,
+                    candidates: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Each target's ``P`` candidate points: the valid points with the smallest
+    :func:`tube_lower_bound`, among those whose bound is inside the radius.
 
-    Args:
-        traj: ``[T,M,F,2]`` each target's proposals.
-        points: ``[T,L,2]`` its scene's map points, in the same frame (any frame: distances
-            only; a frame centred on the target keeps float error small).
-        point_mask: ``[T,L]`` bool, valid points.
-        radius: the tube radius.
-        k: ``K`` slots per proposal; candidates: ``P >= K`` candidate points per target.
+    Args: ``traj [T,M,F,2]``; ``points [T,L,2]`` in the same frame (any frame: distances only; one
+    centred on the target keeps float error small); ``point_mask [T,L]``; ``candidates``: ``P``.
 
-    Returns:
-        ``index [T,M,K]`` into ``L`` (0 in an empty slot), ``valid [T,M,K]`` bool, ``dist
-        [T,M,K]`` (distance to the nearest waypoint) and ``nearest [T,M,K]`` (that waypoint's
-        index). Empty slots hold zeros. A point is in the tube iff its squared distance to a
-        waypoint is below ``radius**2``, exactly as :func:`trnet.ops.tube_mask` decides.
-    """
-    T, M, F, _ = traj.shape
+    Returns ``index [T,P]`` into ``L`` (0 where empty), ``ok [T,P]`` and the points ``[T,P,2]``
+    (zero where empty). Every point of every tube of a target is a candidate unless more than
+    ``P`` points pass the bound."""
     # Pad L by P invalid points so that top-P always exists (also for L < P or L == 0).
     pts = _pad(points, candidates, 1, 0.0)
     ok = _pad(point_mask, candidates, 1, False)
@@ -119,16 +111,45 @@ def nearest_tube_points(traj: Tensor, points: Tensor, point_mask: Tensor, radius
     lb = torch.where(ok & (lb < radius + MARGIN), lb, torch.inf)
     lb_c, cand = lb.topk(candidates, dim=1, largest=False)  # [T,P]
     cand_ok = torch.isfinite(lb_c)
-    cand_pts = torch.where(cand_ok[..., None], _gather_points(pts, cand), 0.0)  # [T,P,2]
-    d2, arg = nearest_waypoint(traj, cand_pts[:, None].expand(-1, M, -1, -1))  # [T,M,P]
+    cand_pts = torch.where(cand_ok[..., None], _gather_points(pts, cand), 0.0)
+    return torch.where(cand_ok, cand, 0), cand_ok, cand_pts
+
+
+def select_nearest(traj: Tensor, cand_pts: Tensor, cand_ok: Tensor, radius: float, k: int
+                   ) -> tuple[Tensor, Tensor, Tensor]:
+    """Which candidates are each proposal's ``k`` nearest tube points.
+
+    ``traj [T,M,F,2]``, ``cand_pts [T,P,2]``, ``cand_ok [T,P]`` -> ``selected [T,M,P]`` bool,
+    ``dist [T,M,P]`` (to the nearest waypoint) and ``nearest [T,M,P]`` (that waypoint's index).
+    A point is in the tube iff its squared distance to a waypoint is below ``radius**2``, as
+    :func:`trnet.ops.tube_mask` decides."""
+    M = traj.shape[1]
+    d2, nearest = nearest_waypoint(traj, cand_pts[:, None].expand(-1, M, -1, -1))  # [T,M,P]
     inside = cand_ok[:, None] & (d2 < radius * radius)
     d2_k, slot = torch.where(inside, d2, torch.inf).topk(k, dim=2, largest=False)  # [T,M,K]
-    valid = torch.isfinite(d2_k)
-    index = torch.gather(cand[:, None].expand(-1, M, -1), 2, slot)
-    index = torch.where(valid, index, 0)
-    dist = torch.where(valid, d2_k, 0.0).sqrt()
-    nearest = torch.where(valid, torch.gather(arg, 2, slot), 0)
-    return index, valid, dist, nearest
+    selected = torch.zeros_like(inside).scatter(2, slot, torch.isfinite(d2_k))
+    return selected, torch.where(inside, d2, 0.0).sqrt(), nearest
+
+
+def nearest_tube_points(traj: Tensor, points: Tensor, point_mask: Tensor, radius: float,
+                        k: int, candidates: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Each proposal's ``k`` nearest map points inside its tube, as slots.
+
+    Args: as :func:`tube_candidates`, and ``k``: ``K <= P`` slots per proposal.
+
+    Returns ``index [T,M,K]`` into ``L`` (0 in an empty slot), ``valid [T,M,K]``, ``dist
+    [T,M,K]`` and ``nearest [T,M,K]`` (see :func:`select_nearest`); empty slots hold zeros.
+    (The model attends over the candidates with the ``selected`` mask instead; this form is for
+    statistics and tests.)"""
+    M = traj.shape[1]
+    cand, cand_ok, cand_pts = tube_candidates(traj, points, point_mask, radius, candidates)
+    selected, dist, nearest = select_nearest(traj, cand_pts, cand_ok, radius, k)
+    key = torch.where(selected, dist, torch.inf)
+    d_k, slot = key.topk(k, dim=2, largest=False)
+    valid = torch.isfinite(d_k)
+    index = torch.where(valid, torch.gather(cand[:, None].expand(-1, M, -1), 2, slot), 0)
+    return (index, valid, torch.where(valid, d_k, 0.0),
+            torch.where(valid, torch.gather(nearest, 2, slot), 0))
 
 
 def nearest_group_proposals(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tensor,
@@ -165,37 +186,40 @@ def nearest_group_proposals(own: Tensor, traj: Tensor, scores: Tensor, agent_mas
 
 def dense_attention(q: Tensor, parts: Sequence[tuple[nn.Linear, nn.Linear, Tensor]],
                     mask: Tensor) -> Tensor:
-    """Multi-head attention of each query over its ``K`` slots.
+    """Multi-head attention of ``M`` queries per row over the row's ``P`` slots.
 
     Args:
-        q: ``[Q,H,C]`` queries.
-        parts: ``(lin_k, lin_v, u)`` with ``u [Q,K,d_i]``: the keys are ``sum_i lin_k(u_i)`` and
-            the values ``sum_i lin_v(u_i)``, split into ``H`` heads of ``C`` channels.
-        mask: ``[Q,K]`` bool, the slots that exist.
+        q: ``[T,M,H,C]`` queries (``M`` per row: a target's modes, or 1).
+        parts: ``(lin_k, lin_v, u)`` with ``u`` either ``[T,P,d_i]`` (shared by the row's
+            queries) or ``[T,M,P,d_i]``: the keys are ``sum_i lin_k(u_i)`` and the values
+            ``sum_i lin_v(u_i)``, split into ``H`` heads of ``C`` channels.
+        mask: ``[T,M,P]`` bool, the slots each query attends to.
 
-    Returns ``[Q,H,C]``; a query with no slot gets zero (as :func:`trnet.ops.edge_attention`).
+    Returns ``[T,M,H,C]``; a query with no slot gets zero (as :func:`trnet.ops.edge_attention`).
 
     The same numbers as projecting every slot, reassociated: the logit is ``q_h . W_k[h] u =
     (W_k[h]^T q_h) . u`` (the key bias adds the same ``q_h . b_h`` to every slot of a query, and
-    softmax ignores it), and the value is ``W_v[h] (sum_k alpha_k u_k) + b_v[h] sum_k alpha_k``.
-    That costs ``Q*K*H*d`` instead of ``Q*K*d*d``.
+    softmax ignores it), and the value is ``W_v[h] (sum_p alpha_p u_p) + b_v[h] sum_p alpha_p``.
+    That costs ``T*M*P*H*d`` instead of ``T*M*P*d*d``, and a shared ``u`` is read once per row.
     """
-    Q, H, C = q.shape
+    T, M, H, C = q.shape
     logits = None
     for lin_k, _, u in parts:
-        qk = torch.einsum("qhc,hcd->qhd", q, lin_k.weight.reshape(H, C, -1))
-        part = torch.einsum("qkd,qhd->qkh", u, qk)
+        qk = torch.einsum("tmhc,hcd->tmhd", q, lin_k.weight.reshape(H, C, -1))
+        eq = "tpd,tmhd->tpmh" if u.dim() == 3 else "tmpd,tmhd->tpmh"
+        part = torch.einsum(eq, u, qk)
         logits = part if logits is None else logits + part
     assert logits is not None
-    logits = logits * C ** -0.5
-    m = mask[..., None]
+    logits = logits * C ** -0.5  # [T,P,M,H]
+    m = rearrange(mask, "t m p -> t p m")[..., None]
     logits = torch.where(m, logits, torch.finfo(logits.dtype).min)
     ex = torch.where(m, (logits - logits.amax(1, keepdim=True)).exp(), 0.0)
-    alpha = ex / ex.sum(1, keepdim=True).clamp_min(torch.finfo(ex.dtype).tiny)  # [Q,K,H]
+    alpha = ex / ex.sum(1, keepdim=True).clamp_min(torch.finfo(ex.dtype).tiny)  # [T,P,M,H]
     out = None
     for _, lin_v, u in parts:
-        pooled = torch.einsum("qkh,qkd->qhd", alpha, u)
-        part = torch.einsum("qhd,hcd->qhc", pooled, lin_v.weight.reshape(H, C, -1))
+        eq = "tpmh,tpd->tmhd" if u.dim() == 3 else "tpmh,tmpd->tmhd"
+        pooled = torch.einsum(eq, alpha, u)
+        part = torch.einsum("tmhd,hcd->tmhc", pooled, lin_v.weight.reshape(H, C, -1))
         if lin_v.bias is not None:
             part = part + alpha.sum(1)[..., None] * lin_v.bias.reshape(H, C)
         out = part if out is None else out + part

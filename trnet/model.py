@@ -97,12 +97,13 @@ class GatedCrossAttention(nn.Module):
 
     def forward_dense(self, x: Tensor, parts: list[tuple[nn.Linear, nn.Linear, Tensor]],
                       mask: Tensor) -> Tensor:
-        """``x [Q,d]``; keys/values ``sum_i lin_k(u_i)``/``sum_i lin_v(u_i)`` of ``u_i [Q,K,d_i]``
-        over the slots ``mask [Q,K]`` (:func:`trnet.dense.dense_attention`) -> ``[Q,d]``."""
+        """``x [T*M,d]`` queries, ``M`` per row; keys/values ``sum_i lin_k(u_i)``/``sum_i
+        lin_v(u_i)`` of ``u_i [T,P,d_i]`` or ``[T,M,P,d_i]`` over the slots ``mask [T,M,P]``
+        (:func:`trnet.dense.dense_attention`) -> ``[T*M,d]``."""
         f = self.norm_q(x)
-        q = rearrange(self.lin_q(f), "q (h c) -> q h c", h=self.heads)
+        q = rearrange(self.lin_q(f), "(t m) (h c) -> t m h c", m=mask.shape[1], h=self.heads)
         attn = dense.dense_attention(q, parts, mask)
-        return self._update(x, f, rearrange(attn, "q h c -> q (h c)"))
+        return self._update(x, f, rearrange(attn, "t m h c -> (t m) (h c)"))
 
     def _update(self, x: Tensor, f: Tensor, attn: Tensor) -> Tensor:
         gate = torch.sigmoid(self.lin_input(f) + self.lin_hidden(attn))
@@ -141,9 +142,10 @@ class TubeQuerySceneAttention(nn.Module):
 
     def forward_dense(self, x: Tensor, pos: Tensor, types: Tensor, offset: Tensor | None,
                       mask: Tensor) -> Tensor:
-        """``x [Q,d]``; per query's ``K`` slots: ``pos [Q,K,2]`` in the target's frame, ``types
-        [Q,K]``, ``offset [Q,K,3]``, ``mask [Q,K]``."""
-        psi = self.norm_kv(self.point_proj(pos) + self.type_embed(types))
+        """``x [T*M,d]``; each target's ``P`` candidate points: ``pos [T,P,2]`` in its frame,
+        ``types [T,P]``; per mode ``offset [T,M,P,3]`` and ``mask [T,M,P]`` (the mode's
+        ``tube_k`` nearest tube points)."""
+        psi = self.norm_kv(self.point_proj(pos) + self.type_embed(types))  # [T,P,d]
         parts = [(self.lin_k, self.lin_v, psi)]
         if self.edge_features and offset is not None:
             parts.append((self.edge_k, self.edge_v, offset))
@@ -180,7 +182,8 @@ class ProposalInteractionAttention(nn.Module):
         kv = key_feat
         if self.relative and rel is not None:
             kv = kv + self.rel_embed(rel)
-        return self.attn.forward_dense(x, [(self.lin_k, self.lin_v, self.norm_kv(kv))], mask)
+        kv = self.norm_kv(kv)[:, None]  # one query per row
+        return self.attn.forward_dense(x, [(self.lin_k, self.lin_v, kv)], mask[:, None])
 
 
 # --------------------------------------------------------------------------------------------
@@ -311,35 +314,32 @@ class RefinementStage(nn.Module):
 
     def _tube_slots(self, own: Tensor, o: Tensor, rot: Tensor, b_idx: Tensor,
                     scene: SceneContext) -> tuple[Tensor, Tensor, Tensor | None, Tensor]:
-        """The dense mode's tube: each proposal's ``K`` nearest points in its tube.
+        """The dense mode's tube: each target's ``P`` candidate points, and per mode a mask of
+        its ``K`` nearest points in its tube.
 
-        Returns, per query ``(t, m)`` and slot: ``pos [T*M,K,2]`` (the point in the target's
-        frame), ``types [T*M,K]``, ``offset [T*M,K,3]`` (as in :meth:`_tube_edges`) and ``mask
-        [T*M,K]``; empty slots hold zeros."""
+        Returns ``pos [T,P,2]`` (the candidates in the target's frame), ``types [T,P]``,
+        ``offset [T,M,P,3]`` (as in :meth:`_tube_edges`) and ``mask [T,M,P]``; empty candidates
+        hold zeros."""
         cfg = self.config
-        T, M, F, _ = own.shape
         radius = self.tube_radius
-        # one padded point, so that an empty slot's index 0 exists even in a scene with no map
+        # one padded point, so that an empty candidate's index 0 exists in a scene with no map
         pmask = dense._pad(scene.point_mask[b_idx], 1, 1, False)  # [T,L+1]
         rel_pts = dense._pad(scene.points[b_idx] - o[:, None], 1, 1, 0.0)  # target-centred
-        rel_pts = torch.where(pmask[..., None], rel_pts, 0.0)
+        rel_pts = torch.where(pmask[..., None], rel_pts, 0.0).detach()
         types = dense._pad(scene.point_types[b_idx].long(), 1, 1, 0)
         rel_own = own.detach() - o[:, None, None]
-        index, valid, dist, nearest = dense.nearest_tube_points(
-            rel_own, rel_pts.detach(), pmask, radius, cfg.tube_k, cfg.num_tube_candidates())
-        point = dense._gather_points(rel_pts, index)  # [T,M,K,2]
-        pos = torch.einsum("tmki,tij->tmkj", point, rot)
-        types = torch.gather(types, 1, index.flatten(1))
+        index, ok, cand = dense.tube_candidates(rel_own, rel_pts, pmask, radius,
+                                                cfg.num_tube_candidates())
+        mask, dist, nearest = dense.select_nearest(rel_own, cand, ok, radius, cfg.tube_k)
+        pos = torch.einsum("tpi,tij->tpj", cand, rot)
+        types = torch.where(ok, torch.gather(types, 1, index), 0)
         offset = None
         if cfg.tube_edge_features:
-            wp = torch.gather(rel_own, 2, nearest[..., None].expand(-1, -1, -1, 2))  # [T,M,K,2]
-            near_local = torch.einsum("tmki,tij->tmkj", point - wp, rot)
+            wp = torch.gather(rel_own, 2, nearest[..., None].expand(-1, -1, -1, 2))  # [T,M,P,2]
+            near_local = torch.einsum("tmpi,tij->tmpj", cand[:, None] - wp, rot)
             offset = torch.cat([near_local, dist[..., None]], -1) / max(radius, 1.0)
-            offset = dense.flatten_slots(torch.where(valid[..., None], offset, 0.0))
-        pos = torch.where(valid[..., None], pos, 0.0)
-        types = torch.where(valid, types.reshape(valid.shape), 0)
-        return (dense.flatten_slots(pos), dense.flatten_slots(types), offset,
-                dense.flatten_slots(valid))
+            offset = torch.where(mask[..., None], offset, 0.0)
+        return pos, types, offset, mask
 
     def _pia_dense(self, xq: Tensor, own: Tensor, traj: Tensor, scores: Tensor, feats: Tensor,
                    headings: Tensor, am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor,
