@@ -58,23 +58,32 @@ def tube_lower_bound(traj: Tensor, points: Tensor) -> Tensor:
     """``traj [T,M,F,2]``, ``points [T,L,2]`` -> ``[T,L]``: a lower bound, over all ``M`` modes,
     of the distance from each point to the target's nearest waypoint."""
     centres, radius = window_disks(traj)
-    px, py = points.unbind(-1)
-    d2 = None
+    return min_sq_dist(points, centres).sqrt() - radius[:, None]
+
+
+def min_sq_dist(points: Tensor, centres: Tensor) -> Tensor:
+    """``points [T,L,2]``, ``centres [T,C,2]`` -> ``[T,L]``: the squared distance to the nearest
+    centre, as a running minimum over the ``C`` centres (x and y apart, in place: no
+    ``[T,L,C]`` tensor)."""
+    px, py = points[..., 0].contiguous(), points[..., 1].contiguous()
+    cx, cy = centres[..., 0].contiguous(), centres[..., 1].contiguous()
+    best = None
     for j in range(centres.shape[1]):
-        dj = (px - centres[:, j, 0:1]).square() + (py - centres[:, j, 1:2]).square()
-        d2 = dj if d2 is None else torch.minimum(d2, dj)
-    assert d2 is not None
-    return d2.sqrt() - radius[:, None]
+        d = (px - cx[:, j, None]).square_().add_((py - cy[:, j, None]).square_())
+        best = d if best is None else torch.minimum(best, d, out=best)
+    assert best is not None
+    return best
 
 
 def nearest_waypoint(traj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
     """``traj [T,M,F,2]``, ``points [T,M,P,2]`` -> squared distance ``[T,M,P]`` from each point
     to its nearest waypoint of that mode, and that waypoint's index ``[T,M,P]`` (the first, on a
     tie). A running minimum over ``F``: no ``[T,M,P,F]`` tensor."""
-    px, py = points.unbind(-1)
+    px, py = points[..., 0].contiguous(), points[..., 1].contiguous()
+    tx, ty = traj[..., 0].contiguous(), traj[..., 1].contiguous()  # [T,M,F]
     best = arg = None
     for f in range(traj.shape[2]):
-        d = (px - traj[:, :, f, 0:1]).square() + (py - traj[:, :, f, 1:2]).square()
+        d = (px - tx[:, :, f, None]).square_().add_((py - ty[:, :, f, None]).square_())
         if best is None:
             best, arg = d, torch.zeros_like(d, dtype=torch.long)
         else:
@@ -170,12 +179,13 @@ def nearest_group_proposals(own: Tensor, traj: Tensor, scores: Tensor, agent_mas
     other = torch.arange(N, device=own.device)[None] != n_idx[:, None]  # [T,N]
     ok = (agent_mask[b_idx] & other)[..., None] & (scores[b_idx] > min_score)  # [T,N,M]
     ok = ok.reshape(T, 1, N * M)
+    # [F,B,1,N*M] keys and [F,T,M,1] queries, x and y apart: one slice per step
+    kx, ky = (rearrange(traj[..., c], "b n m f -> f b 1 (n m)").contiguous() for c in (0, 1))
+    qx, qy = (rearrange(own[..., c], "t m f -> f t m 1").contiguous() for c in (0, 1))
     best = None
     for f in range(F):
-        keys = traj[:, :, :, f][b_idx].reshape(T, 1, N * M, 2)
-        d = (own[:, :, f, None, 0] - keys[..., 0]).square() + (
-            own[:, :, f, None, 1] - keys[..., 1]).square()  # [T,M,N*M]
-        best = d if best is None else torch.minimum(best, d)
+        d = (qx[f] - kx[f][b_idx]).square_().add_((qy[f] - ky[f][b_idx]).square_())
+        best = d if best is None else torch.minimum(best, d, out=best)  # [T,M,N*M]
     assert best is not None
     close = torch.where(ok & (best < distance * distance), best, torch.inf)
     d_k, slot = _pad(close, k, 2, torch.inf).topk(k, dim=2, largest=False)  # [T,M,G]

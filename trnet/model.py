@@ -344,25 +344,30 @@ class RefinementStage(nn.Module):
     def _pia_dense(self, xq: Tensor, own: Tensor, traj: Tensor, scores: Tensor, feats: Tensor,
                    headings: Tensor, am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor,
                    rot: Tensor) -> Tensor:
-        """The dense mode's PIA: each proposal's ``G`` nearest grouped neighbour proposals."""
+        """The dense mode's PIA: each proposal's ``G`` nearest grouped neighbour proposals. An
+        empty slot points at proposal 0 of agent 0 of its scene (finite: padding is zeroed) and
+        is masked out."""
         cfg = self.config
         B, N, M, F, _ = traj.shape
         agent, mode, valid = dense.nearest_group_proposals(
             own.detach(), traj.detach(), scores.detach(), am, b_idx, n_idx, cfg.group_distance,
             cfg.group_min_score, cfg.group_k)  # [T,M,G]
-        eb = b_idx[:, None, None].expand_as(agent)
-        key_feat = self.key_proj(feats)[eb, agent, mode]  # [T,M,G,d]
+        agent_row = b_idx[:, None, None] * N + agent  # into [B*N]
+        row = (agent_row * M + mode).flatten()  # into [B*N*M]
+        key_feat = self.key_proj(feats).reshape(B * N * M, -1).index_select(0, row)
+        key_feat = key_feat.reshape(*valid.shape, -1)  # [T,M,G,d]
         rel = None
         if cfg.relative_neighbours:
             S = cfg.neighbour_samples
             steps = torch.linspace(F - 1, 0, S, device=traj.device).round().long().flip(0)
-            nb = traj[:, :, :, steps][eb, agent, mode]  # [T,M,G,S,2]
-            nb_local = to_local(nb, o, rot) / max(cfg.group_distance, 1.0)
-            dh = headings[eb, agent] - headings[b_idx, n_idx][:, None, None]
+            nb = traj[:, :, :, steps].reshape(B * N * M, S, 2).index_select(0, row)
+            nb_local = torch.einsum("tmgsi,tij->tmgsj", nb.reshape(*valid.shape, S, 2)
+                                    - o[:, None, None, None], rot) / max(cfg.group_distance, 1.0)
+            dh = headings.reshape(-1).index_select(0, agent_row.flatten()).reshape(valid.shape)
+            dh = dh - headings[b_idx, n_idx][:, None, None]
             rel = torch.cat([rearrange(nb_local, "t m g s c -> t m g (s c)"), dh.cos()[..., None],
                              dh.sin()[..., None]], -1)
-            rel = dense.flatten_slots(torch.where(valid[..., None], rel, 0.0))
-        key_feat = torch.where(valid[..., None], key_feat, 0.0)
+            rel = dense.flatten_slots(rel)
         return self.pia.forward_dense(xq, dense.flatten_slots(key_feat), rel,
                                       dense.flatten_slots(valid))
 
