@@ -117,6 +117,7 @@ def check_real_batch(head: TRNet, p: Proposals, scene: SceneContext, tmp_path: P
         a, b = program(*x), onnx(*x)
         report[name] = {"program": max_diff(want, a), "onnx": max_diff(want, b)}
         assert close(want, a) and close(want, b), report
+    print("real batch:", json.dumps(report))  # shown with pytest -s (docs/deploy.md §7)
     return report
 
 
@@ -133,8 +134,7 @@ def test_exported_hivt_head_reproduces_it_on_real_av1_batches(shared_data, tmp_p
     jobs.build_cache(first, scenes, tmp_path / "cache", batch_size=3, progress=False)
     batch = next(ProposalCache(tmp_path / "cache").batches(3))
     head = TRNet.from_pretrained(weights / "trnet")
-    report = check_real_batch(head, batch.proposals, batch.scene, tmp_path)
-    (tmp_path / "report.json").write_text(json.dumps(report))
+    check_real_batch(head, batch.proposals, batch.scene, tmp_path)
 
 
 @pytest.mark.slow
