@@ -94,6 +94,10 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
     torch.set_num_threads(1)
     torch.manual_seed(0)
     edges = TRNet(TRNetConfig(feature_dim=64, num_modes=6, horizon=30)).eval()
+    with torch.no_grad():  # move away from the identity, so that the diff column means something
+        g = torch.Generator().manual_seed(0)
+        for q in edges.parameters():
+            q.add_(torch.randn(q.shape, generator=g) * 0.02)
     caps = PRESETS[preset]
     dense = TRNet(dataclasses.replace(edges.config, attention="dense", **caps)).eval()
     dense.load_state_dict(edges.state_dict())
