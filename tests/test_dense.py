@@ -178,6 +178,8 @@ def test_no_map_no_neighbours_and_nan_padding_stay_finite():
         lone = p.replace(agent_mask=torch.tensor([[True, False, False]] * 2),
                          target_mask=torch.tensor([[True, False, False]] * 2))
         assert torch.isfinite(m(lone, s).trajectories).all()
+        none = m(p.replace(target_mask=torch.zeros(2, 3, dtype=torch.bool)), s)  # T = 0
+        assert torch.equal(none.trajectories, p.trajectories)
         pts, pm = s.points.clone(), s.point_mask.clone()
         pts[:, -5:] = float("nan")  # padded points may hold anything
         pm[:, -5:] = False

@@ -32,7 +32,7 @@ WINDOWS = 6  # window disks per mode in the lower bound (each of about F/6 waypo
 MARGIN = 1e-4  # metres added to the radius in the lower-bound test (float rounding)
 
 
-def _pad(x: Tensor, n: int, dim: int, value: float | bool | int) -> Tensor:
+def _pad(x: Tensor, n: int, dim: int, value: float) -> Tensor:
     """Append ``n`` entries equal to ``value`` along ``dim``."""
     shape = list(x.shape)
     shape[dim] = n
@@ -96,7 +96,7 @@ def nearest_waypoint(traj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
 
 def _gather_points(points: Tensor, index: Tensor) -> Tensor:
     """``points [T,L,C]``, ``index [T,...]`` into ``L`` -> ``[T,...,C]``."""
-    T, C = points.shape[0], points.shape[-1]
+    C = points.shape[-1]
     flat = index.flatten(1)
     out = torch.gather(points, 1, flat[..., None].expand(-1, -1, C))
     return out.reshape(*index.shape, C)
@@ -212,7 +212,7 @@ def dense_attention(q: Tensor, parts: Sequence[tuple[nn.Linear, nn.Linear, Tenso
     softmax ignores it), and the value is ``W_v[h] (sum_p alpha_p u_p) + b_v[h] sum_p alpha_p``.
     That costs ``T*M*P*H*d`` instead of ``T*M*P*d*d``, and a shared ``u`` is read once per row.
     """
-    T, M, H, C = q.shape
+    H, C = q.shape[2:]
     logits = None
     for lin_k, _, u in parts:
         qk = torch.einsum("tmhc,hcd->tmhd", q, lin_k.weight.reshape(H, C, -1))

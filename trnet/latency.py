@@ -84,11 +84,11 @@ def percentiles(fn: Callable[[], object], repeat: int, warmup: int = 2) -> dict:
 
 
 def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: bool = True,
-        log=print) -> dict:  # noqa: A002 - the runner's name
+        log=print) -> dict:
     """The latency table (see the module docstring); returns it as a dict."""
     from trnet import TRNet, TRNetConfig
-    from trnet.export import DeployableHead, OnnxHead, PRESETS, export_onnx, export_program
-    from trnet.export import graph_inputs, load_program
+    from trnet.export import (PRESETS, DeployableHead, OnnxHead, export_onnx, export_program,
+                              graph_inputs, load_program)
     from trnet.neighbour_stats import neighbour_sizes, summarise
 
     torch.set_num_threads(1)

@@ -355,7 +355,7 @@ class RefinementStage(nn.Module):
         agent_row = b_idx[:, None, None] * N + agent  # into [B*N]
         row = (agent_row * M + mode).flatten()  # into [B*N*M]
         key_feat = self.key_proj(feats).reshape(B * N * M, -1).index_select(0, row)
-        key_feat = key_feat.reshape(*valid.shape, -1)  # [T,M,G,d]
+        key_feat = key_feat.reshape(*valid.shape, key_feat.shape[-1])  # [T,M,G,d]
         rel = None
         if cfg.relative_neighbours:
             S = cfg.neighbour_samples
