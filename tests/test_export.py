@@ -160,3 +160,15 @@ def test_presets_are_valid_configs():
 
     for caps in PRESETS.values():
         dataclasses.replace(TRNetConfig(16, 3, 8), attention="dense", **caps)
+
+
+@pytest.mark.slow
+def test_exported_demo_head_reproduces_it_on_the_bundled_scenes(tmp_path):
+    from trnet import demo, jobs
+
+    _, held, _ = demo.demo_split(demo.ASSETS / "scenes")
+    weights = demo.ASSETS / "weights"
+    first = jobs.baseline_first_stage(weights / "first_stage", max_agents=demo.MAX_AGENTS)
+    with torch.no_grad():
+        p, scene = first.adapter(first.predictor, first.make_batch(held[:4]))
+    check_real_batch(TRNet.from_pretrained(weights / "trnet"), p.detach(), scene, tmp_path)
