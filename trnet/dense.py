@@ -1,0 +1,242 @@
+"""The static-shape mode (``TRNetConfig.attention = "dense"``): fixed-K neighbours and masked
+attention over them.
+
+Every tensor here has a shape fixed by the ``T`` targets, ``M`` modes, ``F`` steps, ``N`` agents,
+``L`` map points and the caps ``K`` (``tube_k``), ``G`` (``group_k``) and ``P``
+(``tube_candidates``); no shape depends on the data's values, so a stage built from these
+functions exports (``torch.export``, ONNX) with dynamic batch, agents and map points.
+
+Memory: no ``[T,M,F,L]`` tensor is ever built. Distances are running minima over the small static
+axes (window centres, waypoints), so the largest temporaries are ``[T,L]`` and ``[T,M,P]``.
+
+* :func:`nearest_tube_points`: each proposal's ``K`` nearest map points inside its tube (by the
+  distance to the proposal's nearest waypoint, as ``max_tube_points`` ranks them). A cheap lower
+  bound (window disks of all ``M`` modes) first keeps each target's ``P`` best candidates; when no
+  target has more than ``P`` points with a lower bound inside the radius, and no tube more than
+  ``K`` points, the result is exactly the edge-list tube.
+* :func:`nearest_group_proposals`: each proposal's ``G`` nearest grouped neighbour proposals
+  (Algorithm 2's condition, ranked by the same min-over-steps distance).
+* :func:`dense_attention`: attention of each query over its slots, with a mask, computed without
+  projecting every slot's key and value (see its docstring).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from einops import rearrange
+from torch import Tensor, nn
+
+WINDOWS = 6  # window disks per mode in the lower bound (each of about F/6 waypoints)
+MARGIN = 1e-4  # metres added to the radius in the lower-bound test (float rounding)
+
+
+def _pad(x: Tensor, n: int, dim: int, value: float) -> Tensor:
+    """Append ``n`` entries equal to ``value`` along ``dim``."""
+    shape = list(x.shape)
+    shape[dim] = n
+    return torch.cat([x, x.new_full(shape, value)], dim)
+
+
+def window_disks(traj: Tensor, windows: int = WINDOWS) -> tuple[Tensor, Tensor]:
+    """``traj [T,M,F,2]`` -> window centres ``[T,M*W,2]`` (windows of ``w = ceil(F/windows)``
+    waypoints, ``W = ceil(F/w)``) and ``[T]``, the largest distance of any waypoint of a target
+    from its window's centre."""
+    T, M, F, _ = traj.shape
+    w = max(1, -(-F // windows))
+    W = -(-F // w)
+    if W * w > F:
+        traj = torch.cat([traj, traj[:, :, -1:].expand(-1, -1, W * w - F, -1)], 2)
+    win = traj.reshape(T, M, W, w, 2)
+    centres = win.mean(3)
+    radius = (win - centres.unsqueeze(3)).norm(dim=-1).flatten(1).amax(1)
+    return centres.reshape(T, M * W, 2), radius
+
+
+def tube_lower_bound(traj: Tensor, points: Tensor) -> Tensor:
+    """``traj [T,M,F,2]``, ``points [T,L,2]`` -> ``[T,L]``: a lower bound, over all ``M`` modes,
+    of the distance from each point to the target's nearest waypoint."""
+    centres, radius = window_disks(traj)
+    return min_sq_dist(points, centres).sqrt() - radius[:, None]
+
+
+def min_sq_dist(points: Tensor, centres: Tensor) -> Tensor:
+    """``points [T,L,2]``, ``centres [T,C,2]`` -> ``[T,L]``: the squared distance to the nearest
+    centre, as a running minimum over the ``C`` centres (x and y apart, in place: no
+    ``[T,L,C]`` tensor)."""
+    px, py = points[..., 0].contiguous(), points[..., 1].contiguous()
+    cx, cy = centres[..., 0].contiguous(), centres[..., 1].contiguous()
+    best = None
+    for j in range(centres.shape[1]):
+        d = (px - cx[:, j, None]).square_().add_((py - cy[:, j, None]).square_())
+        best = d if best is None else torch.minimum(best, d, out=best)
+    assert best is not None
+    return best
+
+
+def nearest_waypoint(traj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
+    """``traj [T,M,F,2]``, ``points [T,M,P,2]`` -> squared distance ``[T,M,P]`` from each point
+    to its nearest waypoint of that mode, and that waypoint's index ``[T,M,P]`` (the first, on a
+    tie). A running minimum over ``F``: no ``[T,M,P,F]`` tensor."""
+    px, py = points[..., 0].contiguous(), points[..., 1].contiguous()
+    tx, ty = traj[..., 0].contiguous(), traj[..., 1].contiguous()  # [T,M,F]
+    best = arg = None
+    for f in range(traj.shape[2]):
+        d = (px - tx[:, :, f, None]).square_().add_((py - ty[:, :, f, None]).square_())
+        if best is None:
+            best, arg = d, torch.zeros_like(d, dtype=torch.long)
+        else:
+            closer = d < best
+            best = torch.where(closer, d, best)
+            arg = torch.where(closer, f, arg)
+    assert best is not None and arg is not None
+    return best, arg
+
+
+def _gather_points(points: Tensor, index: Tensor) -> Tensor:
+    """``points [T,L,C]``, ``index [T,...]`` into ``L`` -> ``[T,...,C]``."""
+    C = points.shape[-1]
+    flat = index.flatten(1)
+    out = torch.gather(points, 1, flat[..., None].expand(-1, -1, C))
+    return out.reshape(*index.shape, C)
+
+
+def tube_candidates(traj: Tensor, points: Tensor, point_mask: Tensor, radius: float,
+                    candidates: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Each target's ``P`` candidate points: the valid points with the smallest
+    :func:`tube_lower_bound`, among those whose bound is inside the radius.
+
+    Args: ``traj [T,M,F,2]``; ``points [T,L,2]`` in the same frame (any frame: distances only; one
+    centred on the target keeps float error small); ``point_mask [T,L]``; ``candidates``: ``P``.
+
+    Returns ``index [T,P]`` into ``L`` (0 where empty), ``ok [T,P]`` and the points ``[T,P,2]``
+    (zero where empty). Every point of every tube of a target is a candidate unless more than
+    ``P`` points pass the bound."""
+    # Pad L by P invalid points so that top-P always exists (also for L < P or L == 0).
+    pts = _pad(points, candidates, 1, 0.0)
+    ok = _pad(point_mask, candidates, 1, False)
+    lb = tube_lower_bound(traj, pts)  # [T,L+P]
+    lb = torch.where(ok & (lb < radius + MARGIN), lb, torch.inf)
+    lb_c, cand = lb.topk(candidates, dim=1, largest=False)  # [T,P]
+    cand_ok = torch.isfinite(lb_c)
+    cand_pts = torch.where(cand_ok[..., None], _gather_points(pts, cand), 0.0)
+    return torch.where(cand_ok, cand, 0), cand_ok, cand_pts
+
+
+def select_nearest(traj: Tensor, cand_pts: Tensor, cand_ok: Tensor, radius: float, k: int
+                   ) -> tuple[Tensor, Tensor, Tensor]:
+    """Which candidates are each proposal's ``k`` nearest tube points.
+
+    ``traj [T,M,F,2]``, ``cand_pts [T,P,2]``, ``cand_ok [T,P]`` -> ``selected [T,M,P]`` bool,
+    ``dist [T,M,P]`` (to the nearest waypoint) and ``nearest [T,M,P]`` (that waypoint's index).
+    A point is in the tube iff its squared distance to a waypoint is below ``radius**2``, as
+    :func:`trnet.ops.tube_mask` decides."""
+    M = traj.shape[1]
+    d2, nearest = nearest_waypoint(traj, cand_pts[:, None].expand(-1, M, -1, -1))  # [T,M,P]
+    inside = cand_ok[:, None] & (d2 < radius * radius)
+    d2_k, slot = torch.where(inside, d2, torch.inf).topk(k, dim=2, largest=False)  # [T,M,K]
+    selected = torch.zeros_like(inside).scatter(2, slot, torch.isfinite(d2_k))
+    return selected, torch.where(inside, d2, 0.0).sqrt(), nearest
+
+
+def nearest_tube_points(traj: Tensor, points: Tensor, point_mask: Tensor, radius: float,
+                        k: int, candidates: int) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Each proposal's ``k`` nearest map points inside its tube, as slots.
+
+    Args: as :func:`tube_candidates`, and ``k``: ``K <= P`` slots per proposal.
+
+    Returns ``index [T,M,K]`` into ``L`` (0 in an empty slot), ``valid [T,M,K]``, ``dist
+    [T,M,K]`` and ``nearest [T,M,K]`` (see :func:`select_nearest`); empty slots hold zeros.
+    (The model attends over the candidates with the ``selected`` mask instead; this form is for
+    statistics and tests.)"""
+    M = traj.shape[1]
+    cand, cand_ok, cand_pts = tube_candidates(traj, points, point_mask, radius, candidates)
+    selected, dist, nearest = select_nearest(traj, cand_pts, cand_ok, radius, k)
+    key = torch.where(selected, dist, torch.inf)
+    d_k, slot = key.topk(k, dim=2, largest=False)
+    valid = torch.isfinite(d_k)
+    index = torch.where(valid, torch.gather(cand[:, None].expand(-1, M, -1), 2, slot), 0)
+    return (index, valid, torch.where(valid, d_k, 0.0),
+            torch.where(valid, torch.gather(nearest, 2, slot), 0))
+
+
+def nearest_group_proposals(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tensor,
+                            b_idx: Tensor, n_idx: Tensor, distance: float, min_score: float,
+                            k: int) -> tuple[Tensor, Tensor, Tensor]:
+    """Each proposal's ``k`` nearest grouped neighbour proposals (Algorithm 2).
+
+    Args:
+        own: ``[T,M,F,2]`` the targets' proposals; traj ``[B,N,M,F,2]``, scores ``[B,N,M]``,
+            agent_mask ``[B,N]`` every agent's; ``b_idx, n_idx [T]`` the targets.
+
+    Returns ``agent [T,M,G]``, ``mode [T,M,G]`` (0 in an empty slot) and ``valid [T,M,G]``:
+    neighbour proposal ``(agent, mode)`` is grouped with the query iff it is another valid agent,
+    its score is above ``min_score`` and ``min_f ||own_f - traj_f||**2 < distance**2``.
+    """
+    T, M, F, _ = own.shape
+    N = traj.shape[1]
+    other = torch.arange(N, device=own.device)[None] != n_idx[:, None]  # [T,N]
+    ok = (agent_mask[b_idx] & other)[..., None] & (scores[b_idx] > min_score)  # [T,N,M]
+    ok = ok.reshape(T, 1, N * M)
+    # [F,B,1,N*M] keys and [F,T,M,1] queries, x and y apart: one slice per step
+    kx, ky = (rearrange(traj[..., c], "b n m f -> f b 1 (n m)").contiguous() for c in (0, 1))
+    qx, qy = (rearrange(own[..., c], "t m f -> f t m 1").contiguous() for c in (0, 1))
+    best = None
+    for f in range(F):
+        d = (qx[f] - kx[f][b_idx]).square_().add_((qy[f] - ky[f][b_idx]).square_())
+        best = d if best is None else torch.minimum(best, d, out=best)  # [T,M,N*M]
+    assert best is not None
+    close = torch.where(ok & (best < distance * distance), best, torch.inf)
+    d_k, slot = _pad(close, k, 2, torch.inf).topk(k, dim=2, largest=False)  # [T,M,G]
+    valid = torch.isfinite(d_k)
+    slot = torch.where(valid, slot, 0)
+    return slot // M, slot % M, valid
+
+
+def dense_attention(q: Tensor, parts: Sequence[tuple[nn.Linear, nn.Linear, Tensor]],
+                    mask: Tensor) -> Tensor:
+    """Multi-head attention of ``M`` queries per row over the row's ``P`` slots.
+
+    Args:
+        q: ``[T,M,H,C]`` queries (``M`` per row: a target's modes, or 1).
+        parts: ``(lin_k, lin_v, u)`` with ``u`` either ``[T,P,d_i]`` (shared by the row's
+            queries) or ``[T,M,P,d_i]``: the keys are ``sum_i lin_k(u_i)`` and the values
+            ``sum_i lin_v(u_i)``, split into ``H`` heads of ``C`` channels.
+        mask: ``[T,M,P]`` bool, the slots each query attends to.
+
+    Returns ``[T,M,H,C]``; a query with no slot gets zero (as :func:`trnet.ops.edge_attention`).
+
+    The same numbers as projecting every slot, reassociated: the logit is ``q_h . W_k[h] u =
+    (W_k[h]^T q_h) . u`` (the key bias adds the same ``q_h . b_h`` to every slot of a query, and
+    softmax ignores it), and the value is ``W_v[h] (sum_p alpha_p u_p) + b_v[h] sum_p alpha_p``.
+    That costs ``T*M*P*H*d`` instead of ``T*M*P*d*d``, and a shared ``u`` is read once per row.
+    """
+    H, C = q.shape[2:]
+    logits = None
+    for lin_k, _, u in parts:
+        qk = torch.einsum("tmhc,hcd->tmhd", q, lin_k.weight.reshape(H, C, -1))
+        eq = "tpd,tmhd->tpmh" if u.dim() == 3 else "tmpd,tmhd->tpmh"
+        part = torch.einsum(eq, u, qk)
+        logits = part if logits is None else logits + part
+    assert logits is not None
+    logits = logits * C ** -0.5  # [T,P,M,H]
+    m = rearrange(mask, "t m p -> t p m")[..., None]
+    logits = torch.where(m, logits, torch.finfo(logits.dtype).min)
+    ex = torch.where(m, (logits - logits.amax(1, keepdim=True)).exp(), 0.0)
+    alpha = ex / ex.sum(1, keepdim=True).clamp_min(torch.finfo(ex.dtype).tiny)  # [T,P,M,H]
+    out = None
+    for _, lin_v, u in parts:
+        eq = "tpmh,tpd->tmhd" if u.dim() == 3 else "tpmh,tmpd->tmhd"
+        pooled = torch.einsum(eq, alpha, u)
+        part = torch.einsum("tmhd,hcd->tmhc", pooled, lin_v.weight.reshape(H, C, -1))
+        if lin_v.bias is not None:
+            part = part + alpha.sum(1)[..., None] * lin_v.bias.reshape(H, C)
+        out = part if out is None else out + part
+    assert out is not None
+    return out
+
+
+def flatten_slots(x: Tensor) -> Tensor:
+    """``[T,M,K,...]`` -> ``[T*M,K,...]`` (one row per query)."""
+    return rearrange(x, "t m k ... -> (t m) k ...")
