@@ -294,9 +294,9 @@ class SceneContext:
 
     def __post_init__(self) -> None:
         p, m = self.points, self.point_mask
+        # always, without a data-dependent test, so that the exported graph stays static
         if (isinstance(p, Tensor) and isinstance(m, Tensor) and m.dtype == torch.bool
-                and p.dim() == 3 and tuple(m.shape) == tuple(p.shape[:2])
-                and not bool(m.all())):
+                and p.dim() == 3 and tuple(m.shape) == tuple(p.shape[:2])):
             object.__setattr__(self, "points", p.masked_fill(~m[..., None], 0.0))
 
     @property
