@@ -141,9 +141,13 @@ def test_identical_weights_give_identical_bytes_across_processes(tmp_path):
     assert keys == sorted(keys) and "content_sha256" in keys
 
 
-LEGACY_HEADS = [Path(trnet.__file__).parent / "assets/demo/weights/trnet",
-                Path(__file__).parents[1] / "examples/hivt/weights/trnet",
+LEGACY_HEADS = [Path(__file__).parents[1] / "examples/hivt/weights/trnet",
                 Path(__file__).parents[1] / "examples/pgp/weights/trnet"]
+
+
+def test_the_retrained_demo_head_is_hashed_and_checked():
+    files = read_head(Path(trnet.__file__).parent / "assets/demo/weights/trnet")
+    assert files.checked and files.config.identity_init
 
 
 @pytest.mark.parametrize("directory", LEGACY_HEADS, ids=lambda p: p.parts[-3])
