@@ -436,16 +436,8 @@ class TRNet(nn.Module):
                 traj, scores = outputs[-1].trajectories.detach(), outputs[-1].scores.detach()
             loc, scale, logits_t = self._refine_in_chunks(
                 stage, traj, scores, feats, headings, am, b_idx, n_idx, o, rot, scene)
-            # Scatter the targets back into [B,N,...]; non-targets keep their proposals.
-            out_traj = traj.clone()
-            out_traj[b_idx, n_idx] = to_scene(loc, o, rot)
-            out_scale = torch.ones_like(traj)
-            out_scale[b_idx, n_idx] = scale
-            logits = scores.clamp_min(1e-12).log()
-            logits[b_idx, n_idx] = logits_t
-            out_scores = scores.clone()
-            out_scores[b_idx, n_idx] = logits_t.softmax(-1)
-            outputs.append(Refined(out_traj, out_scale, logits, out_scores, proposals))
+            outputs.append(Refined(*scatter_targets(traj, scores, b_idx, n_idx, o, rot, loc,
+                                                    scale, logits_t), proposals))
         return dataclasses.replace(outputs[-1], stages=tuple(outputs))
 
     def loss(self, refined: Refined, future: Tensor, future_mask: Tensor | None = None
@@ -481,15 +473,7 @@ class TRNet(nn.Module):
     def _stage_loss(self, refined: Refined, future: Tensor, future_mask: Tensor | None
                     ) -> dict[str, Tensor]:
         p = refined.proposals
-        B, N, M, F, _ = refined.trajectories.shape
-        if future.shape != (B, N, F, 2):
-            raise ValueError(f"TRNet.loss(future): expected shape {[B, N, F, 2]}, got "
-                             f"{list(future.shape)}")
-        if future_mask is None:
-            future_mask = torch.ones(B, N, F, dtype=torch.bool, device=future.device)
-        elif future_mask.shape != (B, N, F):
-            raise ValueError(f"TRNet.loss(future_mask): expected shape {[B, N, F]}, got "
-                             f"{list(future_mask.shape)}")
+        future_mask = check_future("TRNet.loss", refined, future, future_mask)
         assert p.target_mask is not None
         use = p.target_mask & future_mask.bool().any(-1)
         b, n = use.nonzero(as_tuple=True)
@@ -568,6 +552,39 @@ class TRNet(nn.Module):
                                 ("trajectories.shape[3] (F)", p.horizon, cfg.horizon)):
             if got != want:
                 raise ValueError(f"Proposals.{name}: expected {want} (from TRNetConfig), got {got}")
+
+
+def scatter_targets(traj: Tensor, scores: Tensor, b: Tensor, n: Tensor, o: Tensor, rot: Tensor,
+                    loc: Tensor, scale: Tensor, logits_t: Tensor
+                    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The ``T`` targets' refined ``loc`` (their own frames), ``scale`` ``[T,M,F,2]`` and
+    ``logits_t`` ``[T,M]`` scattered back into ``[B,N,...]`` trajectories, scales, logits and
+    scores; every other agent keeps its proposal (scale 1, ``logits = log(scores)``)."""
+    out_traj = traj.clone()
+    out_traj[b, n] = to_scene(loc, o, rot)
+    out_scale = torch.ones_like(traj)
+    out_scale[b, n] = scale
+    logits = scores.clamp_min(1e-12).log()
+    logits[b, n] = logits_t
+    out_scores = scores.clone()
+    out_scores[b, n] = logits_t.softmax(-1)
+    return out_traj, out_scale, logits, out_scores
+
+
+def check_future(who: str, refined: Refined, future: Tensor, future_mask: Tensor | None
+                 ) -> Tensor:
+    """Check ``future [B,N,F,2]`` and ``future_mask [B,N,F]`` against ``refined``; returns the
+    mask (all True when ``None``)."""
+    B, N, _, F, _ = refined.trajectories.shape
+    if future.shape != (B, N, F, 2):
+        raise ValueError(f"{who}(future): expected shape {[B, N, F, 2]}, got "
+                         f"{list(future.shape)}")
+    if future_mask is None:
+        return torch.ones(B, N, F, dtype=torch.bool, device=future.device)
+    if future_mask.shape != (B, N, F):
+        raise ValueError(f"{who}(future_mask): expected shape {[B, N, F]}, got "
+                         f"{list(future_mask.shape)}")
+    return future_mask
 
 
 def upgrade_state_dict(state: dict[str, Tensor]) -> dict[str, Tensor]:

@@ -37,7 +37,15 @@ from einops import rearrange
 from torch import Tensor, nn
 
 from trnet.checkpoint import atomic_write_text, load_strict, load_tensors, save_tensors
-from trnet.model import GatedCrossAttention, _rank_within, mlp, rotation, to_local, to_scene
+from trnet.model import (
+    GatedCrossAttention,
+    _rank_within,
+    check_future,
+    mlp,
+    rotation,
+    scatter_targets,
+    to_local,
+)
 from trnet.point_types import NUM_POINT_TYPES
 from trnet.types import Proposals, Refined, SceneContext
 
@@ -481,15 +489,7 @@ class SmartRefine(nn.Module):
                              f"stages and quality), got {type(refined).__name__} with "
                              f"stages={None if refined.stages is None else len(refined.stages)}")
         p = refined.proposals
-        B, N, _, F, _ = refined.trajectories.shape
-        if future.shape != (B, N, F, 2):
-            raise ValueError(f"SmartRefine.loss(future): expected shape {[B, N, F, 2]}, got "
-                             f"{list(future.shape)}")
-        if future_mask is None:
-            future_mask = torch.ones(B, N, F, dtype=torch.bool, device=future.device)
-        elif future_mask.shape != (B, N, F):
-            raise ValueError(f"SmartRefine.loss(future_mask): expected shape {[B, N, F]}, got "
-                             f"{list(future_mask.shape)}")
+        future_mask = check_future("SmartRefine.loss", refined, future, future_mask)
         assert p.target_mask is not None and p.agent_mask is not None
         use = p.target_mask & future_mask.bool().any(-1)
         b, n = use.nonzero(as_tuple=True)
@@ -624,15 +624,8 @@ class SmartRefine(nn.Module):
                  o: Tensor, rot: Tensor, y: Tensor, scale: Tensor, logits_t: Tensor
                  ) -> SmartRefined:
         """The targets' outputs into ``[B,N,...]``; non-targets keep their proposals."""
-        out_traj = traj.clone()
-        out_traj[b, n] = to_scene(y, o, rot)
-        out_scale = torch.ones_like(traj)
-        out_scale[b, n] = scale
-        logits = scores.clamp_min(1e-12).log()
-        logits[b, n] = logits_t
-        out_scores = scores.clone()
-        out_scores[b, n] = logits_t.softmax(-1)
-        return SmartRefined(out_traj, out_scale, logits, out_scores, proposals)
+        return SmartRefined(*scatter_targets(traj, scores, b, n, o, rot, y, scale, logits_t),
+                            proposals)
 
     def _check_sizes(self, p: Proposals) -> None:
         cfg = self.config
