@@ -45,7 +45,7 @@ def kills(tmp_path_factory):
     out = tmp_path_factory.mktemp("kills")
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     subprocess.run([sys.executable, str(HERE / "fault_worker.py"), str(out), "0"], check=True,
-                   env=env, timeout=300)
+                   env=env, timeout=900)  # minutes on a busy machine, seconds on CI
     return json.loads((out / "results.json").read_text())
 
 
