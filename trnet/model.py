@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as Fn
@@ -546,12 +547,17 @@ class TRNet(nn.Module):
         return loc, scale, logits
 
     def _check_sizes(self, p: Proposals) -> None:
-        cfg = self.config
-        for name, got, want in (("features.shape[-1] (D)", p.feature_dim, cfg.feature_dim),
-                                ("trajectories.shape[2] (M)", p.num_modes, cfg.num_modes),
-                                ("trajectories.shape[3] (F)", p.horizon, cfg.horizon)):
-            if got != want:
-                raise ValueError(f"Proposals.{name}: expected {want} (from TRNetConfig), got {got}")
+        check_sizes(p, self.config)
+
+
+def check_sizes(p: Proposals, cfg: Any) -> None:
+    """``p``'s D, M and F against a head config's ``feature_dim``, ``num_modes``, ``horizon``."""
+    for name, got, want in (("features.shape[-1] (D)", p.feature_dim, cfg.feature_dim),
+                            ("trajectories.shape[2] (M)", p.num_modes, cfg.num_modes),
+                            ("trajectories.shape[3] (F)", p.horizon, cfg.horizon)):
+        if got != want:
+            raise ValueError(f"Proposals.{name}: expected {want} (from "
+                             f"{type(cfg).__name__}), got {got}")
 
 
 def scatter_targets(traj: Tensor, scores: Tensor, b: Tensor, n: Tensor, o: Tensor, rot: Tensor,

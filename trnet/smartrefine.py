@@ -41,6 +41,7 @@ from trnet.model import (
     GatedCrossAttention,
     _rank_within,
     check_future,
+    check_sizes,
     mlp,
     rotation,
     scatter_targets,
@@ -628,13 +629,7 @@ class SmartRefine(nn.Module):
                             proposals)
 
     def _check_sizes(self, p: Proposals) -> None:
-        cfg = self.config
-        for name, got, want in (("features.shape[-1] (D)", p.feature_dim, cfg.feature_dim),
-                                ("trajectories.shape[2] (M)", p.num_modes, cfg.num_modes),
-                                ("trajectories.shape[3] (F)", p.horizon, cfg.horizon)):
-            if got != want:
-                raise ValueError(f"Proposals.{name}: expected {want} (from SmartRefineConfig), "
-                                 f"got {got}")
+        check_sizes(p, self.config)
 
 
 def _merge(old: Tensor, new: Tensor, sel: Tensor, keep: Tensor) -> Tensor:
