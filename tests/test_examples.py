@@ -96,3 +96,18 @@ def test_av1_ablation_example_end_to_end(shared_data, tmp_path):
     want = nav["both"]["refined"]["minFDE"] / nav["first_stage"]["first_stage"]["minFDE"] - 1
     assert change == pytest.approx(want, rel=1e-9)
     assert "pia" not in r["baseline_none"]  # heads only on the map-aware first stage
+
+
+def test_custom_predictor_route_api_and_cli(shared_data, tmp_path):
+    """examples/custom: a GRU predictor of "our own" is trained, wrapped, cached, given a head,
+    saved, reloaded and evaluated, through the API and the CLI (--adapter MODULE:CALLABLE)."""
+    run(["examples/custom/run.py", "--out", str(tmp_path), "--limit", "60", "--gru-epochs", "1",
+         "--head-epochs", "1", "--cli"])
+    r = json.loads((tmp_path / "result.json").read_text())
+    assert r["num_samples"] == 12 and "minFDE" in r["paired"]
+    for side in ("first_stage", "refined"):  # the reloaded TwoStage live == its cached proposals
+        assert abs(r[side]["minFDE"] - r["from_cache"][side]["minFDE"]) < 1e-4
+    cli = r["cli"]  # the CLI cached the same predictor on the same held-out split
+    assert cli["num_samples"] == 12
+    assert abs(cli["first_stage"]["minFDE"] - r["first_stage"]["minFDE"]) < 1e-4
+    assert (tmp_path / "twostage" / "trnet.safetensors").is_file()

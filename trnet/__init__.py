@@ -3,6 +3,7 @@
     from trnet import TRNet
     model = TRNet.wrap(my_predictor, adapter=my_adapter)   # -> TwoStage
     refined = model(batch)                                 # -> Refined
+    print(trnet.format_table(trnet.evaluate(model, val_batches)))  # before/after + bootstrap
 """
 
 from trnet._version import __version__
@@ -23,4 +24,16 @@ __all__ = [
     "TRNetConfig",
     "TwoStage",
     "__version__",
+    "evaluate",
+    "format_table",
 ]
+
+
+def __getattr__(name: str):  # type: ignore[no-untyped-def]
+    """``trnet.evaluate`` / ``trnet.format_table`` (:mod:`trnet.evaluation`), imported on first
+    use so that ``import trnet`` stays light."""
+    if name in ("evaluate", "format_table"):
+        import importlib
+
+        return getattr(importlib.import_module("trnet.evaluation"), name)
+    raise AttributeError(f"module 'trnet' has no attribute {name!r}")

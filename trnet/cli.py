@@ -10,7 +10,7 @@
     trnet bench [--quick] [--latency]
     trnet export --head DIR --out FILE [--preset av1|nuscenes]   a .pt2 program and ONNX file
 
-Data specs: ``av1:DIR``, ``av2:DIR``, ``scenarionet:DIR``, ``sim:DIR``, ``scenes:DIR``; map spec
+Data specs: ``av1:DIR``, ``av2:DIR``, ``scenarionet:DIR``, ``sim:DIR``, ``scenes:DIR``, ``compact:FILE``; map spec
 ``navmap:MAPDIR``. ``--split`` picks ``train``, ``heldout`` or ``all`` scenes: Argoverse 1 uses
 its first 2,400 sequences (by id) for training and the last 500 as held out; other sources use
 the first ``--train-fraction`` of scenes in id order.

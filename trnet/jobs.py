@@ -15,7 +15,7 @@ import hashlib
 import importlib
 import json
 import math
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -475,22 +475,22 @@ def _update(ms: dict[int, ForecastMetrics], traj, scores, future, fmask, tmask) 
 
 
 @torch.no_grad()
-def evaluate_two_stage(first: FirstStage, head: TRNet | None, scenes: Sequence[Scene],
-                       convention: str = "argoverse", ks: Sequence[int] = (6, 1),
-                       batch_size: int = 32, progress: bool = True) -> dict:
-    """Run both stages on ``scenes`` (no cache) and compare them; ``head=None`` evaluates the
-    first stage alone (``"refined": None``)."""
+def evaluate_batches(predictor: nn.Module, adapter: Any, head: nn.Module | None,
+                     batches: Iterable[Any], convention: str = "argoverse",
+                     ks: Sequence[int] = (6, 1), progress: bool = True,
+                     total: int | None = None) -> dict:
+    """Run ``adapter(predictor, batch)`` and ``head`` over ``batches`` and compare them: the
+    result dict of :func:`format_table`, with the paired bootstrap of minFDE and MR at
+    ``ks[0]`` under ``"paired"``. ``head=None`` evaluates the first stage alone."""
     from trnet.progress import progress_bar
 
     fm, rm = new_metrics(convention, ks), new_metrics(convention, ks)
-    first.predictor.eval()
+    predictor.eval()
     if head is not None:
         head.eval()
-    batches = scene_batches(scenes, first.make_batch, batch_size)
-    total = math.ceil(len(scenes) / batch_size)
     for batch in progress_bar(batches, desc="evaluating", total=total, disable=not progress):
-        p, scene = first.adapter(first.predictor, batch)
-        fut, fmask = first.adapter.targets(batch)
+        p, scene = adapter(predictor, batch)
+        fut, fmask = adapter.targets(batch)
         _update(fm, p.trajectories, p.scores, fut, fmask, p.target_mask)
         if head is not None:
             r = head(p, scene)
@@ -502,6 +502,16 @@ def evaluate_two_stage(first: FirstStage, head: TRNet | None, scenes: Sequence[S
     if paired:
         result["paired"] = paired["refined vs first"]
     return result
+
+
+def evaluate_two_stage(first: FirstStage, head: TRNet | None, scenes: Sequence[Scene],
+                       convention: str = "argoverse", ks: Sequence[int] = (6, 1),
+                       batch_size: int = 32, progress: bool = True) -> dict:
+    """Run both stages on ``scenes`` (no cache) and compare them; ``head=None`` evaluates the
+    first stage alone (``"refined": None``)."""
+    return evaluate_batches(first.predictor, first.adapter, head,
+                            scene_batches(scenes, first.make_batch, batch_size), convention, ks,
+                            progress, total=math.ceil(len(scenes) / batch_size))
 
 
 def format_table(result: dict) -> str:

@@ -19,7 +19,7 @@ class _Plain:
         self.postfix = ""
         self.n = 0
 
-    def set_postfix_str(self, s: str) -> None:
+    def set_postfix_str(self, s: str, refresh: bool = True) -> None:
         self.postfix = s
 
     def __iter__(self) -> Iterator:
@@ -34,6 +34,18 @@ class _Plain:
                 print(f"{self.desc}: {self.n}{tot} ({self.n / (now - t0):.1f} it/s) "
                       f"{self.postfix}", file=sys.stderr)
 
+    def update(self, n: int = 1) -> None:
+        """Manual mode (``iterable=None``): ``n`` more items done."""
+        self.n += n
+        now = time.time()
+        self._t0 = getattr(self, "_t0", now)
+        self._last = getattr(self, "_last", now)
+        if not self.disable and now - self._last > self.every:
+            self._last = now
+            tot = f"/{self.total}" if self.total else ""
+            print(f"{self.desc}: {self.n}{tot} ({self.n / max(1e-9, now - self._t0):.1f} it/s) "
+                  f"{self.postfix}", file=sys.stderr)
+
     def close(self) -> None:
         pass
 
@@ -47,3 +59,15 @@ def progress_bar(iterable: Iterable[T], desc: str = "", total: int | None = None
                     file=sys.stderr, mininterval=0.5 if sys.stderr.isatty() else 30.0)
     except ImportError:
         return _Plain(iterable, desc=desc, total=total, disable=disable)
+
+
+def step_bar(desc: str = "", total: int | None = None, disable: bool = False):  # type: ignore
+    """A bar advanced by hand, ``bar.update(1)`` after each step (a training batch), so that
+    its count is the steps *done*, not the steps fetched."""
+    try:
+        from tqdm.auto import tqdm
+
+        return tqdm(desc=desc, total=total, disable=disable, dynamic_ncols=True,
+                    file=sys.stderr, mininterval=0.5 if sys.stderr.isatty() else 30.0)
+    except ImportError:
+        return _Plain(None, desc=desc, total=total, disable=disable)

@@ -31,7 +31,7 @@ from torch import nn
 from trnet.atomic import atomic_write_text
 from trnet.checkpoint import load_strict, load_tensors, read_metadata, save_tensors
 from trnet.errors import ResumeError
-from trnet.progress import progress_bar
+from trnet.progress import step_bar
 
 STATE_NAME = "train_state.safetensors"
 
@@ -255,9 +255,9 @@ def fit(module: nn.Module, loss_fn: Callable[[nn.Module, Any], dict],
         t0 = time.time()
         sums: dict[str, float] = {}
         n_batches, n_items = 0, 0
-        bar = progress_bar(batches(epoch, rank, world), desc=f"epoch {epoch + 1}/{cfg.epochs}",
-                           total=steps_per_epoch, disable=not progress or rank != 0)
-        for batch in bar:
+        bar = step_bar(desc=f"epoch {epoch + 1}/{cfg.epochs}", total=steps_per_epoch,
+                       disable=not progress or rank != 0)
+        for batch in batches(epoch, rank, world):
             losses = loss_fn(runner, batch)
             opt.zero_grad(set_to_none=True)
             losses["total"].backward()
@@ -270,11 +270,11 @@ def fit(module: nn.Module, loss_fn: Callable[[nn.Module, Any], dict],
             n_items += count(batch) if count else 1
             for k, v in losses.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach())
-            if hasattr(bar, "set_postfix_str"):
-                rate = n_items / max(1e-9, time.time() - t0)
-                bar.set_postfix_str(f"loss {sums['total'] / n_batches:.3f} | {rate:.1f} scenes/s")
-        if hasattr(bar, "close"):
-            bar.close()
+            rate = n_items / max(1e-9, time.time() - t0)
+            bar.set_postfix_str(f"loss {sums['total'] / n_batches:.3f} | {rate:.1f} scenes/s",
+                                refresh=False)
+            bar.update(1)
+        bar.close()
         record = {"epoch": epoch, "step": step, "lr": sched.get_last_lr()[0],
                   "seconds": time.time() - t0, "batches": n_batches,
                   "scenes_per_s": n_items * world / max(1e-9, time.time() - t0),
@@ -289,8 +289,8 @@ def fit(module: nn.Module, loss_fn: Callable[[nn.Module, Any], dict],
             atomic_write_text(out / "log" / f"epoch-{epoch:03d}.json",
                               json.dumps(record, indent=2) + "\n")
             msg = ", ".join(f"{k} {v:.4g}" if isinstance(v, float) else f"{k} {v}"
-                            for k, v in record.items())
-            print(f"[epoch {epoch + 1}] {msg}", flush=True)
+                            for k, v in record.items() if k != "epoch")  # the log's is 0-based
+            print(f"[epoch {epoch + 1}/{cfg.epochs}] {msg}", flush=True)
         history.append(record)
         done = epoch + 1
         if world > 1:

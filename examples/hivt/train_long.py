@@ -139,6 +139,9 @@ def main() -> None:
     ap.add_argument("--publish", default=None, help="copy the last epoch's model and the logs here")
     ap.add_argument("--data", default=str(DATA), help="the folder holding av1/ and av1-navmap/")
     ap.add_argument("--limit", type=int, default=None, help="read only this many files (tests)")
+    ap.add_argument("--fold", default=None, metavar="K/N",
+                    help="fit only the fitted sequences whose position i has i %% N != K (a "
+                         "cross-fitting fold: it proposes out of fold on the others)")
     args = ap.parse_args()
     work = Path(args.work)
     if args.publish:
@@ -153,6 +156,11 @@ def main() -> None:
     train, _held_out = split_scenes(scenes, n_train)
     del _held_out  # never used for a choice
     fit_set, val = carve_validation(train)
+    if args.fold:
+        k, n = (int(x) for x in args.fold.split("/"))
+        if not 0 <= k < n:
+            raise SystemExit(f"--fold: expected K/N with 0 <= K < N, got {args.fold!r}")
+        fit_set = [s for i, s in enumerate(fit_set) if i % n != k]
     fit200 = fit_set[::max(1, len(fit_set) // len(val))][:len(val)]
     print(f"{report.summary()}; fit {len(fit_set)} / validation {len(val)} "
           f"(loaded in {time.time() - t0:.0f} s)", flush=True)

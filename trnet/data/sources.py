@@ -1,5 +1,5 @@
 """Load scenes from a source spec (``av1:DIR``, ``scenarionet:DIR``, ``av2:DIR``, ``sim:DIR``,
-``scenes:DIR``) and split them deterministically.
+``scenes:DIR``, ``compact:FILE``) and split them deterministically.
 
 ``scenes:DIR`` is a folder written by :func:`trnet.data.store.save_scenes`. The map spec
 ``navmap:MAPDIR`` adds Argoverse 1 navigation-map roads (AV1 only).
@@ -15,7 +15,7 @@ from typing import Any
 from trnet.data.av1 import natural_key
 from trnet.data.scene import Scene, SkipReport
 
-KINDS = ("av1", "scenarionet", "av2", "sim", "scenes")
+KINDS = ("av1", "scenarionet", "av2", "sim", "scenes", "compact")
 AV1_SPLIT = (2400, 500)  # train / held-out of the 2,900 AV1 sequences, in id order
 
 
@@ -59,7 +59,8 @@ def load_scenes(spec: str, map_spec: str | None = None, past: int = 20, future: 
     """Read the scenes of ``spec``.
 
     Args:
-        spec: ``av1:DIR``, ``scenarionet:DIR``, ``av2:DIR``, ``sim:DIR`` or ``scenes:DIR``.
+        spec: ``av1:DIR``, ``scenarionet:DIR``, ``av2:DIR``, ``sim:DIR``, ``scenes:DIR``
+            or ``compact:FILE`` (:mod:`trnet.data.compact`).
         map_spec: ``navmap:MAPDIR`` (AV1 only), or ``None``.
         past, future: steps of history (including the current step) and of future. AV1 uses
             them to check the target's track (current index ``past - 1``); ScenarioNet cuts
@@ -86,6 +87,15 @@ def load_scenes(spec: str, map_spec: str | None = None, past: int = 20, future: 
         from trnet.data.scenarionet import read_scenarionet_dir
         return read_scenarionet_dir(path, past=past, future=future, limit=limit,
                                     progress=progress, **options)
+    if kind == "compact":
+        from trnet.data.compact import load_compact
+        if options:
+            raise TypeError(f"compact:FILE takes no reader options, got {sorted(options)}")
+        scenes, report = load_compact(path)
+        if limit is not None:
+            scenes = scenes[:limit]
+            report.kept = len(scenes)
+        return scenes, report
     if kind == "scenes":
         from trnet.data.store import load_scenes_dir
         if options:
