@@ -1,6 +1,6 @@
 """``trnet``: the command line.
 
-    trnet demo [--train]                      the main job on the bundled simulated scenes
+    trnet demo [--sim [--train]] [--out DIR]  the main job on bundled real (or simulated) scenes
     trnet data sim --scenes N --out DIR       simulate a dataset (needs trnet[sim])
     trnet train --first-stage baseline --data SPEC --out DIR
     trnet cache --adapter NAME --weights DIR --data SPEC --out CACHE
@@ -62,9 +62,14 @@ def build_parser() -> argparse.ArgumentParser:
                         help="show the traceback of an error (also accepted after the command)")
     sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("demo", help="refine the bundled simulated scenes and draw a picture")
-    p.add_argument("--train", action="store_true", help="retrain both stages from scratch")
-    p.add_argument("--out", default="trnet-demo", help="output folder (PNG, JSON, weights)")
+    p = sub.add_parser("demo", help="HiVT-64 + TRNet on bundled held-out Argoverse 1 "
+                                    "sequences: the table and a picture")
+    p.add_argument("--sim", action="store_true",
+                   help="the bundled simulated scenes and their built-in predictor instead")
+    p.add_argument("--train", action="store_true",
+                   help="with --sim: retrain both stages from scratch on the simulated scenes")
+    p.add_argument("--out", default="trnet-demo",
+                   help="output folder for demo.png and results.json (default ./trnet-demo)")
     p.add_argument("--epochs", type=int, default=None, help="with --train: epochs per stage")
     p.set_defaults(func=cmd_demo)
 
@@ -340,7 +345,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from trnet import demo
 
-    demo.run(out_dir=args.out, train=args.train, epochs=args.epochs)
+    demo.run(out_dir=args.out, sim=args.sim, train=args.train, epochs=args.epochs)
     return 0
 
 

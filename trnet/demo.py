@@ -1,15 +1,24 @@
-"""``trnet demo``: the main job on an embedded default, with no download.
+"""``trnet demo``: the main job on bundled real scenes, with no download.
 
-1. Loads the bundled simulated scenes (``trnet/assets/demo/scenes``, made by ``trnet data sim``)
-   and the bundled weights of the built-in predictor and a TRNet head
-   (``trnet/assets/demo/weights``), both trained here on those scenes' training split.
-2. Refines the held-out scenes and prints the before/after table (argoverse convention).
-3. Writes ``demo.png``: map, histories, ground truth, proposals, refined trajectories and the tube
-   of the best mode, for the first held-out targets; and ``results.json``.
+By default (real Argoverse 1 scenes):
 
-``--train`` retrains both stages from scratch on the training split (about 17 minutes on one
-shared core)
-and writes the new weights to ``OUT/weights``.
+1. Loads 300 Argoverse 1 sequences that no bundled weights were trained or selected on (the
+   first 300 of the 500 held out, in id order, with their navigation-map crops;
+   ``trnet/assets/av1/heldout.safetensors``, :mod:`trnet.data.compact`), and the bundled
+   HiVT-64 first stage and TRNet head (``trnet/assets/hivt``, the same folder as
+   ``examples/hivt/weights``).
+2. Refines every target and prints the before/after table with the paired bootstrap.
+3. Writes ``demo.png`` (panels chosen by a stated rule: the first two held-out targets, the
+   largest improvement and the largest degradation in minFDE6, each labelled) and
+   ``results.json`` into ``--out`` (default ``./trnet-demo``).
+
+The data are Argoverse 1 (CC BY-NC-SA 4.0) with navigation maps from OpenStreetMap (CC BY-NC 4.0);
+see ``trnet/assets/av1/LICENSE.md``. The code stays Apache-2.0.
+
+``--sim`` runs the same on the bundled simulated scenes (``trnet/assets/demo``: the built-in
+predictor and a head trained on their training split); ``--sim --train`` retrains both stages
+from scratch on that split (about 17 minutes on one shared core) and writes the new weights to
+``OUT/weights``.
 """
 
 from __future__ import annotations
@@ -30,6 +39,9 @@ from trnet.model import TRNet
 from trnet.train import TrainConfig
 
 ASSETS = Path(__file__).resolve().parent / "assets" / "demo"
+AV1_SCENES = ASSETS.parent / "av1" / "heldout.safetensors"
+HIVT_WEIGHTS = ASSETS.parent / "hivt"
+PANELS_FIRST = 2  # the picture: the first two held-out targets, then the largest gain and loss
 TRAIN_FRACTION = 0.8
 FIRST_EPOCHS = 30
 HEAD_EPOCHS = 30
@@ -80,48 +92,101 @@ def train_demo(train, held, out: Path, epochs: int | None = None,  # type: ignor
     return weights
 
 
-def run(out_dir: str | Path = "trnet-demo", train: bool = False, epochs: int | None = None,
-        scenes_dir: Path | None = None, weights_dir: Path | None = None,
-        max_examples: int = 4, progress: bool = True) -> dict:
+def run(out_dir: str | Path = "trnet-demo", sim: bool = False, train: bool = False,
+        epochs: int | None = None, scenes_dir: Path | None = None,
+        weights_dir: Path | None = None, progress: bool = True) -> dict:
+    """The demo; returns the result dict (also written to ``OUT/results.json``)."""
+    if train and not sim:
+        raise ValueError("trnet demo --train: retraining needs the training scenes, which only "
+                         "the simulated set bundles; use `trnet demo --sim --train`")
     t0 = time.time()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    train_s, held_s, report = demo_split(scenes_dir or ASSETS / "scenes")
-    print(f"bundled scenes: {len(train_s)} train / {len(held_s)} held out ({report.summary()})")
-    weights = Path(weights_dir or ASSETS / "weights")
-    if train:
-        weights = train_demo(train_s, held_s, out, epochs=epochs, progress=progress)
-    elif not (weights / "trnet" / "trnet.safetensors").is_file():
-        raise FileNotFoundError(f"{weights}: no bundled weights; run `trnet demo --train`")
-    first = jobs.baseline_first_stage(weights / "first_stage", max_agents=MAX_AGENTS)
+    if sim:
+        train_s, held_s, report = demo_split(scenes_dir or ASSETS / "scenes")
+        print(f"bundled simulated scenes: {len(train_s)} train / {len(held_s)} held out "
+              f"({report.summary()})")
+        weights = Path(weights_dir or ASSETS / "weights")
+        if train:
+            weights = train_demo(train_s, held_s, out, epochs=epochs, progress=progress)
+        elif not (weights / "trnet" / "trnet.safetensors").is_file():
+            raise FileNotFoundError(f"{weights}: no bundled weights; run `trnet demo --sim "
+                                    f"--train`")
+        first = jobs.baseline_first_stage(weights / "first_stage", max_agents=MAX_AGENTS)
+        title = "TRNet refinement on held-out simulated scenes"
+    else:
+        from trnet.adapters.hivt import load_first_stage
+        from trnet.data.compact import load_compact
+
+        held_s, report = load_compact(scenes_dir or AV1_SCENES)
+        print(f"bundled Argoverse 1 held-out sequences: {len(held_s)} "
+              f"(CC BY-NC-SA 4.0; maps CC BY-NC 4.0 / OpenStreetMap)")
+        weights = Path(weights_dir or HIVT_WEIGHTS)
+        first = load_first_stage(weights / "first_stage")
+        title = "HiVT-64 + TRNet on held-out Argoverse 1 sequences"
     head = TRNet.from_pretrained(weights / "trnet")
-    result = jobs.evaluate_two_stage(first, head, held_s, progress=progress)
+    panels = Panels()
+    result = jobs.evaluate_batches(first.predictor, first.adapter, head,
+                                   jobs.scene_batches(held_s, first.make_batch, 32),
+                                   progress=progress, total=-(-len(held_s) // 32),
+                                   on_batch=panels.collect)
     result["weights"] = str(weights)
+    result["data"] = "simulated" if sim else "av1"
     print(jobs.format_table(result))
+    png = panels.draw(out / "demo.png", head.config.stage_tube_radius(0), title)
+    result["panels"] = panels.chosen
+    result["seconds"] = time.time() - t0
     atomic_write_text(out / "results.json", json.dumps(result, indent=2) + "\n")
-    png = draw(first, head, held_s[:max_examples], out / "demo.png")
-    print(f"wrote {out / 'results.json'} and {png} ({time.time() - t0:.0f} s)")
+    print(f"wrote {out / 'results.json'} and {png} ({result['seconds']:.0f} s)")
     return result
 
 
-@torch.no_grad()
-def draw(first, head: TRNet, scenes, path: Path) -> Path:  # type: ignore[no-untyped-def]
-    from trnet.viz import plot_examples
+class Panels:
+    """Collects every refined target of a run (``collect`` is ``evaluate_batches``'s
+    ``on_batch``), then draws the panels chosen by the stated rule: the first
+    :data:`PANELS_FIRST` targets in data order, the largest improvement and the largest
+    degradation in minFDE over the modes (among the rest)."""
 
-    batch = first.make_batch(scenes)
-    first.predictor.eval()
-    head.eval()
-    p, scene = first.adapter(first.predictor, batch)
-    r = head(p, scene)
-    items = []
-    for b in range(len(scenes)):
-        n = int(batch.target_mask[b].nonzero()[0])
-        pm = scene.point_mask[b]
-        items.append(dict(
-            history=batch.history[b].numpy(), history_mask=batch.history_mask[b].numpy(),
-            target=n, future=batch.future[b, n].numpy(),
-            proposals=p.trajectories[b, n].numpy(), proposal_scores=p.scores[b, n].numpy(),
-            refined=r.trajectories[b, n].numpy(), refined_scores=r.scores[b, n].numpy(),
-            points=scene.points[b][pm].numpy(), title=f"{batch.scene_ids[b]} (agent {n})"))
-    return plot_examples(items, path, head.config.stage_tube_radius(0),
-                         suptitle="TRNet refinement on held-out simulated scenes")
+    def __init__(self) -> None:
+        self.items: list[dict] = []
+        self.chosen: list[dict] = []
+
+    def collect(self, batch, p, scene, r) -> None:  # type: ignore[no-untyped-def]
+        from trnet.viz import min_fde
+
+        for b, n in p.target_mask.nonzero().tolist():
+            if not bool(batch.future_mask[b, n].all()):
+                continue  # a panel needs the whole ground truth
+            pm = scene.point_mask[b]
+            item = dict(
+                history=batch.history[b].numpy(), history_mask=batch.history_mask[b].numpy(),
+                target=n, future=batch.future[b, n].numpy(),
+                proposals=p.trajectories[b, n].numpy(), proposal_scores=p.scores[b, n].numpy(),
+                refined=r.trajectories[b, n].numpy(), refined_scores=r.scores[b, n].numpy(),
+                points=scene.points[b][pm].numpy(), title=f"{batch.scene_ids[b]} (agent {n})")
+            item["change"] = (min_fde(item["refined"], item["future"])
+                              - min_fde(item["proposals"], item["future"]))
+            self.items.append(item)
+
+    def draw(self, path: Path, tube_radius: float, title: str) -> Path:
+        from trnet.viz import plot_examples
+
+        picks = [(i, f"first held-out target #{i + 1}")
+                 for i in range(min(PANELS_FIRST, len(self.items)))]
+        rest = [i for i in range(len(self.items)) if i >= PANELS_FIRST]
+        if rest:
+            gain = min(rest, key=lambda i: self.items[i]["change"])
+            picks.append((gain, "largest improvement"))
+            others = [i for i in rest if i != gain]
+            if others:
+                loss = max(others, key=lambda i: self.items[i]["change"])
+                worse = self.items[loss]["change"] > 0
+                picks.append((loss, "largest degradation" if worse
+                              else "smallest improvement (no target got worse)"))
+        panels = []
+        for i, label in picks:
+            item = {k: v for k, v in self.items[i].items() if k != "change"}
+            panels.append({**item, "label": label})
+            self.chosen.append({"scene": item["title"], "label": label,
+                                "minFDE_change_m": float(self.items[i]["change"])})
+        return plot_examples(panels, path, tube_radius, suptitle=title)

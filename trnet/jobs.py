@@ -478,10 +478,12 @@ def _update(ms: dict[int, ForecastMetrics], traj, scores, future, fmask, tmask) 
 def evaluate_batches(predictor: nn.Module, adapter: Any, head: nn.Module | None,
                      batches: Iterable[Any], convention: str = "argoverse",
                      ks: Sequence[int] = (6, 1), progress: bool = True,
-                     total: int | None = None) -> dict:
+                     total: int | None = None,
+                     on_batch: Callable[..., None] | None = None) -> dict:
     """Run ``adapter(predictor, batch)`` and ``head`` over ``batches`` and compare them: the
     result dict of :func:`format_table`, with the paired bootstrap of minFDE and MR at
-    ``ks[0]`` under ``"paired"``. ``head=None`` evaluates the first stage alone."""
+    ``ks[0]`` under ``"paired"``. ``head=None`` evaluates the first stage alone.
+    ``on_batch(batch, proposals, scene, refined)`` sees every batch's outputs (pictures)."""
     from trnet.progress import progress_bar
 
     fm, rm = new_metrics(convention, ks), new_metrics(convention, ks)
@@ -492,9 +494,12 @@ def evaluate_batches(predictor: nn.Module, adapter: Any, head: nn.Module | None,
         p, scene = adapter(predictor, batch)
         fut, fmask = adapter.targets(batch)
         _update(fm, p.trajectories, p.scores, fut, fmask, p.target_mask)
+        r = None
         if head is not None:
             r = head(p, scene)
             _update(rm, r.trajectories, r.scores, fut, fmask, p.target_mask)
+        if on_batch is not None:
+            on_batch(batch, p, scene, r)
     if head is None:
         return summarise(fm, None, ks, convention)
     result = summarise(fm, rm, ks, convention)
