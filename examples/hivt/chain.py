@@ -36,6 +36,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from train_long import DATA, carve_validation  # noqa: E402
 
+CV_FLOOR = 3.600  # the constant-velocity floor's held-out minFDE6 (docs/results.md §1b)
+
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
@@ -137,8 +139,11 @@ def plot(results: dict, path: Path) -> None:
         ax.axhline(0, color="grey", lw=0.8)
         ax.set_xlabel("first-stage held-out minFDE6 (m)")
         ax.set_ylabel(f"TRNet change in {name} (%), 95% CI")
-        ax.invert_xaxis()
+        ax.axvline(CV_FLOOR, color="0.5", ls=":", lw=1)
+        ax.annotate("constant-velocity floor", (CV_FLOOR, ax.get_ylim()[0]), fontsize=7,
+                    xytext=(3, 4), textcoords="offset points", color="0.4")
         ax.grid(alpha=0.3)
+    axes[0].invert_xaxis()  # shared: once inverts both; stronger first stages to the right
     fig.suptitle("TRNet (both modules) on HiVT-64 checkpoints, 500 held-out AV1 sequences")
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
