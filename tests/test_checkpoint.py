@@ -141,8 +141,7 @@ def test_identical_weights_give_identical_bytes_across_processes(tmp_path):
     assert keys == sorted(keys) and "content_sha256" in keys
 
 
-LEGACY_HEADS = [Path(__file__).parents[1] / "examples/hivt/weights/trnet",
-                Path(__file__).parents[1] / "examples/pgp/weights/trnet"]
+LEGACY_HEADS = [Path(__file__).parents[1] / "examples/pgp/weights/trnet"]
 
 
 def test_the_retrained_demo_head_is_hashed_and_checked():

@@ -159,6 +159,6 @@ def train(model: GRUPredictor, scenes, epochs: int = 10, batch_size: int = 32,  
             nn.utils.clip_grad_norm_(model.parameters(), 5.0)
             opt.step()
             sched.step()
-            total, count = total + float(loss), count + 1
+            total, count = total + float(loss.detach()), count + 1
         log(f"[gru epoch {epoch + 1}/{epochs}] loss {total / max(count, 1):.3f}")
     return model.eval()

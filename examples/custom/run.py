@@ -5,7 +5,8 @@ commands it prints, ``--cli`` runs them).
     python examples/custom/run.py --out /tmp/custom            # all 2,900 AV1 sequences
     python examples/custom/run.py --out /tmp/custom --limit 200 --gru-epochs 2 --head-epochs 1
 
-The split is trnet's: the first 80% of the sequences (id order) train, the rest are held out;
+The split is trnet's (the CLI's ``--split``): the first 2,400 of the 2,900 AV1 sequences (id
+order) train and the last 500 are held out, as everywhere in trnet (80/20 for a ``--limit``);
 the head picks its epoch on every 10th training sequence (``jobs.train_head``). Both stages only
 ever see the training part.
 """
@@ -31,6 +32,7 @@ from trnet import TRNet, TwoStage, evaluate, format_table  # noqa: E402
 from trnet import jobs  # noqa: E402
 from trnet.cache import ProposalCache  # noqa: E402
 from trnet.data import load_scenes, split_scenes  # noqa: E402
+from trnet.data.sources import AV1_SPLIT  # noqa: E402
 from trnet.train import TrainConfig  # noqa: E402
 
 DATA = HERE.parents[1].parent / "shared" / "data"
@@ -53,7 +55,8 @@ def main(argv: list[str] | None = None) -> dict:
     data_spec, map_spec = f"av1:{data / 'av1'}", f"navmap:{data / 'av1-navmap'}"
     scenes, report = load_scenes(data_spec, map_spec, past=20, future=30, limit=args.limit,
                                  progress=False)
-    train, held = split_scenes(scenes, int(len(scenes) * 0.8))
+    n_train = AV1_SPLIT[0] if len(scenes) == sum(AV1_SPLIT) else int(round(len(scenes) * 0.8))
+    train, held = split_scenes(scenes, n_train)  # the CLI's --split, the same sequences
     print(f"{report.summary()}: {len(train)} train / {len(held)} held out")
 
     # 1. train your predictor (your own loop; nothing of trnet but the batches)

@@ -65,6 +65,9 @@ def main() -> None:
     ap.add_argument("--work", required=True)
     ap.add_argument("--variant", default="3stage_narrow")
     ap.add_argument("--head-epochs", type=int, default=8)
+    ap.add_argument("--head-option", action="append", default=[], metavar="KEY=JSON",
+                    help="a TRNetConfig field on top of the variant (the shipped head: "
+                         "d_model=64, see docs/results.md)")
     ap.add_argument("--publish", default=None)
     ap.add_argument("--caches", default="in_sample,out_of_fold",
                     help="which caches to build and train on (in_sample alone needs no folds)")
@@ -118,7 +121,8 @@ def main() -> None:
         if sorted(cache.scene_ids[:n_fit]) != sorted(s.scene_id for s in fit_set):
             raise SystemExit(f"{cdir}: its first {n_fit} scenes are not the fitted ones")
         out = work / f"head-{name}"
-        cfg = variant_config(cache, args.variant, "concat", 20.0, {})
+        extra = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.head_option)}
+        cfg = variant_config(cache, args.variant, "concat", 20.0, extra)
         if not (out / "trnet" / "trnet.safetensors").is_file():
             jobs.train_head(cache, out, jobs.head_config_for(cache, **cfg),
                             TrainConfig(epochs=args.head_epochs, batch_size=32),
@@ -158,7 +162,8 @@ def publish(dest: Path, final, head_dir: Path, args, keep: str, heldout: dict) -
                 "4.0 / OpenStreetMap",
         "first_stage": f"HiVT-64 port, epoch {args.epoch + 1} of one 64-epoch cosine run (batch "
                        f"8, AdamW 5e-4, weight decay 1e-4), kept on validation minFDE6",
-        "head": f"TRNet {args.variant} ({args.head_epochs} epochs at batch 32), trained on "
+        "head": f"TRNet {args.variant} {' '.join(args.head_option)} ({args.head_epochs} epochs "
+                f"at batch 32), trained on "
                 f"{keep.replace('_', '-')} proposals of the 2,200 fitted sequences, epoch kept "
                 f"on the 200 validation sequences",
     })
