@@ -60,6 +60,8 @@ def test_the_bundled_real_scenes_carry_their_licence():
 
     with safetensors.safe_open(str(ASSETS / "av1" / "heldout.safetensors"), "np") as f:
         assert "CC BY-NC-SA 4.0" in f.metadata()["attribution"]
+    weights = (ASSETS / "hivt" / "LICENSE.md").read_text()
+    assert "CC BY-NC-SA 4.0" in weights and "OpenStreetMap" in weights
 
 
 def test_demo_sim_runs_on_the_bundled_simulated_scenes(tmp_path, capsys):

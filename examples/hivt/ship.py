@@ -150,6 +150,27 @@ def main() -> None:
                 results[keep]["heldout"])
 
 
+LICENSE = """# Bundled weights: what they were trained on, and their terms
+
+- `first_stage/`: the HiVT-64 port (`trnet.adapters.hivt`), epoch {epoch} of one 64-epoch run of
+  `examples/hivt/train_long.py`, kept on validation minFDE6.
+- `trnet/`: a TRNet head ({head}) trained on that first stage's cached proposals
+  (`examples/hivt/ship.py`), its epoch kept on validation.
+
+Both were trained here on the first 2,400 Argoverse 1 motion-forecasting sequences of
+`../shared/data/av1` (2,200 fitted, 200 for validation) with the OpenStreetMap navigation-map
+roads of `../shared/data/av1-navmap`:
+
+- Argoverse 1: (c) Argo AI, LLC, Argoverse Terms of Use, CC BY-NC-SA 4.0
+  (https://creativecommons.org/licenses/by-nc-sa/4.0/); Chang et al., CVPR 2019.
+- Navigation maps: (c) OpenStreetMap contributors, aligned by Schmidt et al., ICRA 2023,
+  CC BY-NC 4.0 (https://creativecommons.org/licenses/by-nc/4.0/).
+
+The weights are shared under the same non-commercial, share-alike terms, with this attribution.
+trnet's code is Apache-2.0.
+"""
+
+
 def publish(dest: Path, final, head_dir: Path, args, keep: str, heldout: dict) -> None:  # type: ignore
     if dest.exists():
         shutil.rmtree(dest)
@@ -167,6 +188,8 @@ def publish(dest: Path, final, head_dir: Path, args, keep: str, heldout: dict) -
                 f"{keep.replace('_', '-')} proposals of the 2,200 fitted sequences, epoch kept "
                 f"on the 200 validation sequences",
     })
+    (dest / "LICENSE.md").write_text(LICENSE.format(
+        epoch=args.epoch + 1, head=f"{args.variant} {' '.join(args.head_option)}".strip()))
     ref = {k: heldout[k] for k in ("num_samples", "num_skipped", "k", "convention",
                                    "first_stage", "refined")}
     ref["source"] = (f"examples/hivt/ship.py --epoch {args.epoch} (results.json, {keep}): the "
