@@ -71,6 +71,9 @@ def main() -> None:
     ap.add_argument("--convention", default="argoverse", choices=("argoverse", "nuscenes"))
     ap.add_argument("--k", type=int, action="append", default=None)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--val", default=None, metavar="START:END",
+                    help="validation scenes START..END-1 of the cache (the held-out ones are "
+                         "those after END); default every 10th of the training scenes")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     cache = ProposalCache(args.cache)
@@ -78,6 +81,11 @@ def main() -> None:
     extra = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.head_option)}
     ks = tuple(args.k or (6, 1))
     train, held = list(range(args.train)), list(range(args.train, len(cache)))
+    val = None
+    if args.val:
+        a, b = (int(x) for x in args.val.split(":"))
+        val, held = list(range(a, b)), list(range(max(b, args.train), len(cache)))
+        train = [i for i in train if not a <= i < b]
     results_path = work / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     results.setdefault("train_seconds", {})
@@ -95,7 +103,8 @@ def main() -> None:
             t0 = time.time()
             jobs.train_head(cache, out, cfg, TrainConfig(epochs=args.epochs,
                                                          batch_size=args.batch_size),
-                            indices=train, progress=False, convention=args.convention, k=ks[0])
+                            indices=train, val_indices=val, progress=False,
+                            convention=args.convention, k=ks[0])
             results["train_seconds"][name] = time.time() - t0
         heads[name] = load_head(out / "trnet")
         sel = json.loads((out / "trnet" / "selection.json").read_text())
