@@ -95,12 +95,24 @@ def test_cli_export_writes_the_program(tmp_path):
 # Real batches: the committed example heads
 # --------------------------------------------------------------------------------------------
 def caps_without_truncation(head: TRNet, p: Proposals, scene: SceneContext) -> dict:
-    """Dense caps at which nothing of this batch is truncated (every agent a target)."""
+    """Dense caps at which nothing of this batch is truncated (every agent a target), at every
+    cascade stage: stage k pools around stage k-1's output, with its own tube radius."""
     from trnet.neighbour_stats import neighbour_sizes
 
-    sizes = neighbour_sizes(head.config, p, scene, all_agents=True)
-    return {"tube_k": max(1, int(sizes["tube"].max())), "group_k": max(1, int(sizes["group"].max())),
-            "tube_candidates": max(int(sizes["tube"].max()), int(sizes["candidates"].max()), 1)}
+    every = p.replace(target_mask=p.agent_mask)
+    with torch.no_grad():
+        refined = head.eval()(every, scene)
+    inputs = [every] + [every.replace(trajectories=r.trajectories, scores=r.scores)
+                        for r in (refined.stages or ())[:-1]]
+    caps = {"tube_k": 1, "group_k": 1, "tube_candidates": 1}
+    for k, q in enumerate(inputs):
+        sizes = neighbour_sizes(head.config, q, scene, all_agents=True, stage=k)
+        tube = int(sizes["tube"].max())
+        caps = {"tube_k": max(caps["tube_k"], tube),
+                "group_k": max(caps["group_k"], int(sizes["group"].max())),
+                "tube_candidates": max(caps["tube_candidates"], tube,
+                                       int(sizes["candidates"].max()))}
+    return caps
 
 
 def check_real_batch(head: TRNet, p: Proposals, scene: SceneContext, tmp_path: Path) -> dict:

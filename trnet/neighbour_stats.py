@@ -27,13 +27,15 @@ QUANTILES = (0.5, 0.9, 0.95, 0.99, 1.0)
 
 
 def neighbour_sizes(cfg: TRNetConfig, p: Proposals, scene: SceneContext,
-                    all_agents: bool = False) -> dict[str, Tensor]:
-    """``{"tube": [R], "group": [R], "candidates": [T]}`` with ``R = T*M`` rows (float)."""
+                    all_agents: bool = False, stage: int = 0) -> dict[str, Tensor]:
+    """``{"tube": [R], "group": [R], "candidates": [T]}`` with ``R = T*M`` rows (float), for the
+    tube radius of cascade stage ``stage``; for ``stage > 0`` pass as ``p`` the proposals with
+    the previous stage's trajectories and scores (what that stage pools around)."""
     assert p.agent_mask is not None and p.target_mask is not None
     b, n = (p.agent_mask if all_agents else p.target_mask).nonzero(as_tuple=True)
     traj = torch.where(p.agent_mask[..., None, None, None], p.trajectories, 0.0)
     own = traj[b, n]  # [T,M,F,2]
-    radius = cfg.stage_tube_radius(0)
+    radius = cfg.stage_tube_radius(stage)
     pts, pm = scene.points[b], scene.point_mask[b]
     tube = _tube_mask_grouped(own, pts, pm, radius, 5).sum(-1)  # [T,M]
     centre = p.origins[b, n][:, None]
