@@ -1,5 +1,5 @@
 """The compact single-file scene set (trnet.data.compact): round trip within its stated
-quantisation, range and integrity errors, and the bundled real-scene demo set."""
+precision (float32 offsets from a float64 origin), integrity errors, and the spec."""
 
 from __future__ import annotations
 
@@ -24,13 +24,18 @@ def _assert_close(a, b) -> None:  # type: ignore[no-untyped-def]
     assert a.current_index == b.current_index and abs(a.dt - b.dt) < 1e-6
     assert np.array_equal(a.valid, b.valid) and np.array_equal(a.target_indices, b.target_indices)
     v = a.valid
-    assert np.abs(a.positions[v] - b.positions[v]).max(initial=0) <= 0.005 + 1e-6
-    d = np.angle(np.exp(1j * (a.headings[v].astype(np.float64) - b.headings[v])))
-    assert np.abs(d).max(initial=0) <= 0.5e-4 + 1e-6
+    o = b.positions[b.target_indices[0], b.current_index]
+
+    def bound(x):  # float32 rounding of the offset from the origin, per coordinate
+        return np.spacing(np.abs(x - o).astype(np.float32)).astype(np.float64) + 1e-12
+
+    assert (np.abs(a.positions[v] - b.positions[v]) <= bound(a.positions[v])).all()
+    assert np.array_equal(a.headings[v].astype(np.float32), b.headings[v])  # exact
+    assert not b.positions[~v].any() and not b.headings[~v].any()  # unobserved: 0
     assert np.array_equal(a.map_types, b.map_types)
     assert [len(p) for p in a.map_polylines] == [len(p) for p in b.map_polylines]
     for p, q in zip(a.map_polylines, b.map_polylines):
-        assert np.abs(p - q).max(initial=0) <= 0.005 + 1e-6
+        assert (np.abs(p - q) <= bound(p)).all()
 
 
 @settings(max_examples=25, deadline=None)
@@ -57,21 +62,22 @@ def test_same_scenes_give_same_bytes(tmp_path: Path) -> None:
     assert (tmp_path / "a.safetensors").read_bytes() == (tmp_path / "b.safetensors").read_bytes()
 
 
-def test_far_point_is_refused_naming_the_scene(tmp_path: Path) -> None:
+def test_non_finite_point_is_refused_naming_the_scene(tmp_path: Path) -> None:
     s = make_scene(0)
-    s.map_polylines = [np.array([[s.positions[0, s.current_index, 0] + 400.0, 0.0]], np.float32)]
+    s.map_polylines = [np.array([[np.nan, 0.0]], np.float32)]
     s.map_types = np.array([1], np.int64)
-    with pytest.raises(ValueError, match=r"scene 's0' map_polylines: .*400|crop"):
+    with pytest.raises(ValueError, match=r"scene 's0' map_polylines: expected finite"):
         save_compact([s], tmp_path / "x.safetensors")
     assert not (tmp_path / "x.safetensors").exists()
 
 
-def test_headings_are_wrapped_not_clipped(tmp_path: Path) -> None:
-    s = make_scene(1)
-    s.headings = (s.headings + 4 * math.pi).astype(np.float32)  # unwrapped by two turns
-    save_compact([s], tmp_path / "h.safetensors")
-    back = load_compact(tmp_path / "h.safetensors")[0][0]
-    _assert_close(s, back)
+def test_far_scenes_keep_their_precision(tmp_path: Path) -> None:
+    """City-frame coordinates (AV1: thousands of metres) and points 2 km from the origin."""
+    s = make_scene(3, offset=4.5e5)
+    s.map_polylines = [np.array([[s.positions[0, 0, 0] + 2000.0, 1.0]], np.float64)]
+    s.map_types = np.array([2], np.int64)
+    save_compact([s], tmp_path / "far.safetensors")
+    _assert_close(s, load_compact(tmp_path / "far.safetensors")[0][0])
 
 
 def test_flipped_byte_and_foreign_file_are_named(tmp_path: Path) -> None:

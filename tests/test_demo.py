@@ -37,7 +37,8 @@ def test_demo_runs_on_the_bundled_real_scenes(tmp_path, capsys):
 
 def test_the_bundled_real_scenes_are_the_first_held_out_ones(shared_data):
     """The bundle is the first 300 of the 500 held-out sequences (never fitted or used for a
-    choice), equal to the source files within the stated 5 mm quantisation."""
+    choice), equal to the source files within float32 rounding of the offsets, and HiVT-64
+    proposes exactly the same on both."""
     import numpy as np
 
     from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
@@ -49,8 +50,17 @@ def test_the_bundled_real_scenes_are_the_first_held_out_ones(shared_data):
     assert [s.scene_id for s in bundled] == [s.scene_id for s in held[:300]]
     for a, b in zip(held[:300], bundled):
         assert np.array_equal(a.valid, b.valid)
-        assert np.abs(a.positions[a.valid] - b.positions[b.valid]).max() <= 0.005 + 1e-9
+        assert np.abs(a.positions[a.valid] - b.positions[b.valid]).max() <= 1e-4
         assert sum(map(len, a.map_polylines)) == sum(map(len, b.map_polylines))
+    import torch
+
+    from trnet.adapters.hivt import load_first_stage
+
+    first = load_first_stage(ASSETS / "hivt" / "first_stage")
+    with torch.no_grad():
+        pa, _ = first.adapter(first.predictor, first.make_batch(held[:16]))
+        pb, _ = first.adapter(first.predictor, first.make_batch(bundled[:16]))
+    assert torch.equal(pa.trajectories, pb.trajectories) and torch.equal(pa.scores, pb.scores)
 
 
 def test_the_bundled_real_scenes_carry_their_licence():

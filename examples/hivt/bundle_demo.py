@@ -23,7 +23,7 @@ DATA = REPO.parent / "shared" / "data"
 OUT = REPO / "trnet" / "assets" / "av1"
 
 ATTRIBUTION = ("Argoverse 1 motion-forecasting sequences (Argo AI; Chang et al., CVPR 2019), "
-               "CC BY-NC-SA 4.0, converted and quantised by trnet; navigation maps from "
+               "CC BY-NC-SA 4.0, converted by trnet; navigation maps from "
                "OpenStreetMap (© OpenStreetMap contributors) in the Argoverse 1 city frames "
                "(Schmidt et al., ICRA 2023), CC BY-NC 4.0")
 
@@ -31,14 +31,14 @@ LICENSE = """# Bundled data: licence and attribution
 
 `heldout.safetensors` holds {count} Argoverse 1 motion-forecasting sequences (the first {count}
 of the 500 that trnet holds out, in id order) with the navigation-map roads around them, in
-trnet's compact scene format (`trnet.data.compact`: positions rounded to 1 cm, headings to
-1e-4 rad; AV1's per-step timestamps left out).
+trnet's compact scene format (`trnet.data.compact`: float32 offsets from a float64 origin per
+sequence, observed steps only; AV1's per-step timestamps left out).
 
 - **Argoverse 1**: © Argo AI, LLC, released under the Argoverse Terms of Use and the
   Creative Commons Attribution-NonCommercial-ShareAlike 4.0 International licence
   (CC BY-NC-SA 4.0, https://creativecommons.org/licenses/by-nc-sa/4.0/). Chang et al.,
   "Argoverse: 3D Tracking and Forecasting with Rich Maps", CVPR 2019. Changes: converted to
-  trnet's compact format and quantised as above. This subset is shared under the same licence.
+  trnet's compact format as above. This subset is shared under the same licence.
 - **Navigation maps**: road-level maps of Miami and Pittsburgh from OpenStreetMap
   (© OpenStreetMap contributors, https://www.openstreetmap.org/copyright), aligned to the
   Argoverse 1 city frames by Schmidt et al., "Exploring Navigation Maps for Learning-Based

@@ -1,9 +1,9 @@
 """A compact, single-file scene set: the form in which trnet bundles real scenes (the demo's
-Argoverse 1 held-out sequences), about 16 KB per AV1 sequence with its navigation-map crop.
+Argoverse 1 held-out sequences), about 17 KB per AV1 sequence with its navigation-map crop.
 
 One safetensors file, no pickle. Each scene is stored relative to an *origin*, the first
-target's position at the current step (its nearest observed one where that is missing; float64, so city-frame coordinates come back exactly up
-to the quantisation below):
+target's position at the current step (its nearest observed one where that is missing; float64),
+and only its observed steps carry values:
 
 ============================  ===============  =================================================
 name                          shape / dtype    meaning
@@ -11,15 +11,17 @@ name                          shape / dtype    meaning
 ``origin``                    ``[S,2]`` f64    per scene, the frame origin added back on load
 ``num_agents``, ``num_steps`` ``[S]`` int32    ``A_i``, ``T_i``
 ``current_index``, ``dt``     ``[S]`` i32/f32  :class:`~trnet.data.scene.Scene` fields
-``step_offset``               ``[S+1]`` int64  scene ``i`` owns rows ``[o_i, o_{i+1})`` below
-``positions_cm``              ``[R,2]`` int16  positions minus origin, centimetres (±327 m)
-``headings_1e4``              ``[R]`` int16    headings wrapped to (-π, π], 1e-4 rad units
-``valid``                     ``[R]`` uint8    observed (1) or not (0); positions are 0 there
+``step_offset``               ``[S+1]`` int64  scene ``i`` owns rows ``[o_i, o_{i+1})`` of
+                                               ``valid`` (``A_i*T_i``, agent-major)
+``valid``                     ``[R]`` uint8    observed (1) or not (0)
+``observed_offset``           ``[S+1]`` int64  scene ``i`` owns rows ``[v_i, v_{i+1})`` below
+``positions``                 ``[V,2]`` f32    observed positions minus the origin
+``headings``                  ``[V]`` f32      observed headings, radians
 ``target_offset``             ``[S+1]`` int64  slices of ``target_indices``
 ``target_indices``            ``[K]`` int32
 ``polyline_offset``           ``[S+1]`` int64  scene ``i`` owns polylines ``[q_i, q_{i+1})``
 ``point_offset``              ``[Q+1]`` int64  polyline ``j`` owns points ``[p_j, p_{j+1})``
-``map_points_cm``             ``[P,2]`` int16  map vertices minus origin, centimetres
+``map_points``                ``[P,2]`` f32    map vertices minus the origin
 ``map_types``                 ``[Q]`` int16    :mod:`trnet.point_types` codes
 ============================  ===============  =================================================
 
@@ -27,9 +29,14 @@ The strings (scene and agent ids, agent types, city, meta) are one JSON document
 metadata (``scenes``), beside ``format``, ``version``, ``attribution`` and the content hash of
 :mod:`trnet.tensorfile`, checked on load.
 
-**Quantisation** (stated, tested): positions and map points are rounded to 1 cm (at most 5 mm
-off), headings to 1e-4 rad. A scene with a valid position or map point more than 327.67 m from
-its origin cannot be stored: :func:`save_compact` raises naming the scene (crop it first).
+**Precision** (stated, tested): positions and map points are float32 offsets from a float64
+origin, so they come back within float32 rounding of the offset (about 1e-5 m at 100 m).
+That is what batching does anyway: :func:`trnet.data.batch.collate` recentres in float64 and
+casts to float32, and a HiVT-64 first stage gives bit-identical proposals on a bundled AV1
+scene and on its source file. (Rounding to 1 cm, or even 0.1 mm, does not: HiVT's frames come
+from the last displacement, which for slow agents is millimetres, so it moved per-target minFDE6
+by 15 cm and 1 cm on average.) Unobserved steps come back as 0 (position and heading), as the
+readers leave them.
 """
 
 from __future__ import annotations
@@ -47,20 +54,16 @@ from trnet.data.scene import Scene, SkipReport
 from trnet.errors import DataError, reading
 
 FORMAT = "trnet-compact-scenes"
-VERSION = 1
-CM = 100.0
-HEADING_SCALE = 1e4
-LIMIT = 32767
+VERSION = 2
 
 
-def _cm(xy: np.ndarray, origin: np.ndarray, scene_id: str, what: str) -> np.ndarray:
-    q = np.rint((np.asarray(xy, dtype=np.float64) - origin) * CM)
-    if q.size and np.abs(q).max() > LIMIT:
-        far = float(np.abs(q).max() / CM)
-        raise ValueError(f"save_compact: scene {scene_id!r} {what}: expected every point within "
-                         f"{LIMIT / CM:.2f} m of the origin (the first target at the current "
-                         f"step), got one {far:.1f} m away; crop the scene first")
-    return q.astype(np.int16)
+def _offsets(xy: np.ndarray, origin: np.ndarray, scene_id: str, what: str) -> np.ndarray:
+    """``xy - origin`` as float32, refusing non-finite values (naming the scene)."""
+    rel = (np.asarray(xy, dtype=np.float64).reshape(-1, 2) - origin).astype(np.float32)
+    if not np.isfinite(rel).all():
+        raise ValueError(f"save_compact: scene {scene_id!r} {what}: expected finite coordinates, "
+                         f"got NaN or inf")
+    return rel
 
 
 def _origin(s: Scene, valid: np.ndarray) -> np.ndarray:
@@ -83,9 +86,9 @@ def save_compact(scenes: Sequence[Scene], path: str | Path, attribution: str = "
     if not scenes:
         raise ValueError("save_compact: expected at least one scene, got none")
     cols: dict[str, list] = {k: [] for k in ("origin", "num_agents", "num_steps", "current_index",
-                                             "dt", "positions_cm", "headings_1e4", "valid",
-                                             "target_indices", "map_points_cm", "map_types")}
-    step_off, tgt_off, poly_off, pt_off = [0], [0], [0], [0]
+                                             "dt", "positions", "headings", "valid",
+                                             "target_indices", "map_points", "map_types")}
+    step_off, obs_off, tgt_off, poly_off, pt_off = [0], [0], [0], [0], [0]
     strings = []
     for s in scenes:
         if len(s.target_indices) == 0:
@@ -93,22 +96,21 @@ def save_compact(scenes: Sequence[Scene], path: str | Path, attribution: str = "
                              f"least one target, got none")
         valid = np.asarray(s.valid, bool)
         origin = _origin(s, valid)
-        pos = np.where(valid[..., None], s.positions, origin)  # invalid rows store 0
         cols["origin"].append(origin)
         cols["num_agents"].append(s.num_agents)
         cols["num_steps"].append(s.num_steps)
         cols["current_index"].append(s.current_index)
         cols["dt"].append(s.dt)
-        cols["positions_cm"].append(_cm(pos, origin, s.scene_id, "positions").reshape(-1, 2))
-        wrapped = np.angle(np.exp(1j * np.asarray(s.headings, np.float64)))
-        h = np.where(valid, wrapped, 0.0)
-        cols["headings_1e4"].append(np.rint(h * HEADING_SCALE).astype(np.int16).reshape(-1))
+        cols["positions"].append(_offsets(np.asarray(s.positions)[valid], origin, s.scene_id,
+                                          "positions"))
+        cols["headings"].append(np.asarray(s.headings, np.float32)[valid])
         cols["valid"].append(valid.astype(np.uint8).reshape(-1))
         step_off.append(step_off[-1] + s.num_agents * s.num_steps)
+        obs_off.append(obs_off[-1] + int(valid.sum()))
         cols["target_indices"].append(np.asarray(s.target_indices, np.int32))
         tgt_off.append(tgt_off[-1] + len(s.target_indices))
         for line in s.map_polylines:
-            cols["map_points_cm"].append(_cm(line, origin, s.scene_id, "map_polylines"))
+            cols["map_points"].append(_offsets(line, origin, s.scene_id, "map_polylines"))
             pt_off.append(pt_off[-1] + len(line))
         cols["map_types"].append(np.asarray(s.map_types, np.int16))
         poly_off.append(poly_off[-1] + len(s.map_polylines))
@@ -122,15 +124,16 @@ def save_compact(scenes: Sequence[Scene], path: str | Path, attribution: str = "
         "current_index": np.asarray(cols["current_index"], np.int32),
         "dt": np.asarray(cols["dt"], np.float32),
         "step_offset": np.asarray(step_off, np.int64),
-        "positions_cm": np.concatenate(cols["positions_cm"]),
-        "headings_1e4": np.concatenate(cols["headings_1e4"]),
         "valid": np.concatenate(cols["valid"]),
+        "observed_offset": np.asarray(obs_off, np.int64),
+        "positions": np.concatenate(cols["positions"]).reshape(-1, 2),
+        "headings": np.concatenate(cols["headings"]),
         "target_offset": np.asarray(tgt_off, np.int64),
         "target_indices": np.concatenate(cols["target_indices"]),
         "polyline_offset": np.asarray(poly_off, np.int64),
         "point_offset": np.asarray(pt_off, np.int64),
-        "map_points_cm": (np.concatenate(cols["map_points_cm"]) if cols["map_points_cm"]
-                          else np.zeros((0, 2), np.int16)),
+        "map_points": (np.concatenate(cols["map_points"]) if cols["map_points"]
+                       else np.zeros((0, 2), np.float32)),
         "map_types": np.concatenate(cols["map_types"]),
     }
     meta = {"format": FORMAT, "version": str(VERSION), "attribution": attribution,
@@ -166,15 +169,18 @@ def _scene(a: dict, i: int, strings: dict) -> Scene:
     n, t = int(a["num_agents"][i]), int(a["num_steps"][i])
     o = a["origin"][i]
     rows = slice(int(a["step_offset"][i]), int(a["step_offset"][i + 1]))
+    obs = slice(int(a["observed_offset"][i]), int(a["observed_offset"][i + 1]))
     valid = a["valid"][rows].reshape(n, t).astype(bool)
-    pos = a["positions_cm"][rows].reshape(n, t, 2).astype(np.float64) / CM + o
-    heads = (a["headings_1e4"][rows].reshape(n, t).astype(np.float64) / HEADING_SCALE)
+    pos = np.zeros((n, t, 2))
+    pos[valid] = a["positions"][obs].astype(np.float64) + o
+    heads = np.zeros((n, t), np.float32)
+    heads[valid] = a["headings"][obs]
     q0, q1 = int(a["polyline_offset"][i]), int(a["polyline_offset"][i + 1])
     po = a["point_offset"]
-    lines = [a["map_points_cm"][int(po[j]):int(po[j + 1])].astype(np.float64) / CM + o
+    lines = [a["map_points"][int(po[j]):int(po[j + 1])].astype(np.float64) + o
              for j in range(q0, q1)]
     tg = slice(int(a["target_offset"][i]), int(a["target_offset"][i + 1]))
-    return Scene(scene_id=strings["scene_id"], positions=pos, headings=heads.astype(np.float32),
+    return Scene(scene_id=strings["scene_id"], positions=pos, headings=heads,
                  valid=valid, agent_ids=list(strings["agent_ids"]),
                  agent_types=list(strings["agent_types"]),
                  target_indices=a["target_indices"][tg].astype(np.int64),
