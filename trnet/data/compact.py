@@ -13,7 +13,8 @@ name                          shape / dtype    meaning
 ``current_index``, ``dt``     ``[S]`` i32/f32  :class:`~trnet.data.scene.Scene` fields
 ``step_offset``               ``[S+1]`` int64  scene ``i`` owns rows ``[o_i, o_{i+1})`` of
                                                ``valid`` (``A_i*T_i``, agent-major)
-``valid``                     ``[R]`` uint8    observed (1) or not (0)
+``valid_bits``                ``[ceil(R/8)]``  observed or not, one bit per (agent, step) row
+                              uint8            (``numpy.packbits``, big-endian bit order)
 ``observed_offset``           ``[S+1]`` int64  scene ``i`` owns rows ``[v_i, v_{i+1})`` below
 ``positions``                 ``[V,2]`` f32    observed positions minus the origin
 ``headings``                  ``[V]`` f32      observed headings, radians
@@ -25,8 +26,8 @@ name                          shape / dtype    meaning
 ``map_types``                 ``[Q]`` int16    :mod:`trnet.point_types` codes
 ============================  ===============  =================================================
 
-The strings (scene and agent ids, agent types, city, meta) are one JSON document in the file's
-metadata (``scenes``), beside ``format``, ``version``, ``attribution`` and the content hash of
+The strings (scene and agent ids, agent types, city, meta) are one JSON document, zlib-compressed
+and base64-encoded, in the file's metadata (``scenes_zlib``), beside ``format``, ``version``, ``attribution`` and the content hash of
 :mod:`trnet.tensorfile`, checked on load.
 
 **Precision** (stated, tested): positions and map points are float32 offsets from a float64
@@ -41,7 +42,9 @@ readers leave them.
 
 from __future__ import annotations
 
+import base64
 import json
+import zlib
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -124,7 +127,7 @@ def save_compact(scenes: Sequence[Scene], path: str | Path, attribution: str = "
         "current_index": np.asarray(cols["current_index"], np.int32),
         "dt": np.asarray(cols["dt"], np.float32),
         "step_offset": np.asarray(step_off, np.int64),
-        "valid": np.concatenate(cols["valid"]),
+        "valid_bits": np.packbits(np.concatenate(cols["valid"])),
         "observed_offset": np.asarray(obs_off, np.int64),
         "positions": np.concatenate(cols["positions"]).reshape(-1, 2),
         "headings": np.concatenate(cols["headings"]),
@@ -136,8 +139,9 @@ def save_compact(scenes: Sequence[Scene], path: str | Path, attribution: str = "
                        else np.zeros((0, 2), np.float32)),
         "map_types": np.concatenate(cols["map_types"]),
     }
+    text = json.dumps(strings, separators=(",", ":"), allow_nan=False).encode("utf-8")
     meta = {"format": FORMAT, "version": str(VERSION), "attribution": attribution,
-            "scenes": json.dumps(strings, separators=(",", ":"), allow_nan=False)}
+            "scenes_zlib": base64.b64encode(zlib.compress(text, 9)).decode("ascii")}
     return atomic_write_bytes(path, tensorfile.dump(stn.save(arrays), meta))
 
 
@@ -158,7 +162,8 @@ def load_compact(path: str | Path) -> tuple[list[Scene], SkipReport]:
             raise DataError(f"{path}: expected version {VERSION}, got {meta.get('version')!r}",
                             path=path, reason="format_error")
         a = stn.load(raw)
-        strings = json.loads(meta["scenes"])
+        a["valid"] = np.unpackbits(a["valid_bits"], count=int(a["step_offset"][-1]))
+        strings = json.loads(zlib.decompress(base64.b64decode(meta["scenes_zlib"])))
         scenes = [_scene(a, i, strings[i]) for i in range(len(strings))]
     report = SkipReport()
     report.kept = len(scenes)
