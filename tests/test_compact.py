@@ -3,19 +3,17 @@ precision (float32 offsets from a float64 origin), integrity errors, and the spe
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from test_batch import make_scene
 
 from trnet.data.compact import load_compact, save_compact
 from trnet.data.sources import load_scenes
 from trnet.errors import TrnetError
-
-from test_batch import make_scene
 
 
 def _assert_close(a, b) -> None:  # type: ignore[no-untyped-def]

@@ -53,7 +53,6 @@ def test_the_bundled_real_scenes_are_the_first_held_out_ones(shared_data):
         assert np.abs(a.positions[a.valid] - b.positions[b.valid]).max() <= 1e-4
         assert sum(map(len, a.map_polylines)) == sum(map(len, b.map_polylines))
     import torch
-
     from trnet.adapters.hivt import load_first_stage
 
     first = load_first_stage(ASSETS / "hivt" / "first_stage")

@@ -12,12 +12,18 @@ import torch
 from helpers import perturb
 
 from trnet import TRNet, TRNetConfig
-from trnet.export import (DeployableHead, OnnxHead, example_inputs, export, graph_inputs,
-                          load_program)
+from trnet.export import (
+    DeployableHead,
+    OnnxHead,
+    example_inputs,
+    export,
+    graph_inputs,
+    load_program,
+)
 from trnet.types import Proposals, SceneContext
 
 REPO = Path(__file__).resolve().parents[1]
-TOL = dict(atol=1e-5, rtol=1e-6)  # float32 at the tens of metres of a batch frame
+TOL = {"atol": 1e-5, "rtol": 1e-6}  # float32 at the tens of metres of a batch frame
 pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")
 

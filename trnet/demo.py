@@ -27,8 +27,6 @@ import json
 import time
 from pathlib import Path
 
-import torch
-
 from trnet import jobs
 from trnet.atomic import atomic_write_text
 from trnet.baseline import BaselineConfig
@@ -54,7 +52,7 @@ def demo_split(scenes_dir: Path = ASSETS / "scenes"):  # type: ignore[no-untyped
     from trnet.data.sources import split_key
 
     n_groups = len({split_key(s) for s in scenes})
-    train, held = split_scenes(scenes, int(round(n_groups * TRAIN_FRACTION)))
+    train, held = split_scenes(scenes, round(n_groups * TRAIN_FRACTION))
     return train, held, report
 
 
@@ -158,12 +156,12 @@ class Panels:
             if not bool(batch.future_mask[b, n].all()):
                 continue  # a panel needs the whole ground truth
             pm = scene.point_mask[b]
-            item = dict(
-                history=batch.history[b].numpy(), history_mask=batch.history_mask[b].numpy(),
-                target=n, future=batch.future[b, n].numpy(),
-                proposals=p.trajectories[b, n].numpy(), proposal_scores=p.scores[b, n].numpy(),
-                refined=r.trajectories[b, n].numpy(), refined_scores=r.scores[b, n].numpy(),
-                points=scene.points[b][pm].numpy(), title=f"{batch.scene_ids[b]} (agent {n})")
+            item = {
+                "history": batch.history[b].numpy(), "history_mask": batch.history_mask[b].numpy(),
+                "target": n, "future": batch.future[b, n].numpy(),
+                "proposals": p.trajectories[b, n].numpy(), "proposal_scores": p.scores[b, n].numpy(),
+                "refined": r.trajectories[b, n].numpy(), "refined_scores": r.scores[b, n].numpy(),
+                "points": scene.points[b][pm].numpy(), "title": f"{batch.scene_ids[b]} (agent {n})"}
             item["change"] = (min_fde(item["refined"], item["future"])
                               - min_fde(item["proposals"], item["future"]))
             self.items.append(item)

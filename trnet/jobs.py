@@ -59,8 +59,11 @@ def cv_first_stage(directory: str | Path | None = None, past: int = 20, future: 
                    max_agents: int = 64, dt: float = 0.1) -> FirstStage:
     """The constant-velocity floor (:mod:`trnet.constant_velocity`) for windows of ``past`` and
     ``future`` steps of ``dt`` seconds: no weights, so ``directory`` is ignored."""
-    from trnet.constant_velocity import (ConstantVelocity, ConstantVelocityAdapter,
-                                         ConstantVelocityConfig)
+    from trnet.constant_velocity import (
+        ConstantVelocity,
+        ConstantVelocityAdapter,
+        ConstantVelocityConfig,
+    )
 
     cv = ConstantVelocity(ConstantVelocityConfig(past=past, horizon=future, dt=dt))
     return FirstStage(cv, ConstantVelocityAdapter(),

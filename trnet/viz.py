@@ -12,7 +12,6 @@ from pathlib import Path
 import numpy as np
 
 
-
 def _plt():  # type: ignore[no-untyped-def]
     try:
         import matplotlib
@@ -83,8 +82,8 @@ def draw_target(ax, history: np.ndarray, history_mask: np.ndarray, target: int,
         a, b = proposals[m, -1], refined[m, -1]
         if np.linalg.norm(b - a) > moved:
             ax.annotate("", xy=(float(b[0]), float(b[1])), xytext=(float(a[0]), float(a[1])),
-                        arrowprops=dict(arrowstyle="->", color="black", lw=0.8,
-                                        shrinkA=0, shrinkB=2), zorder=8)
+                        arrowprops={"arrowstyle": "->", "color": "black", "lw": 0.8,
+                                        "shrinkA": 0, "shrinkB": 2}, zorder=8)
     ax.plot(future[:, 0], future[:, 1], c="#27ae60", lw=2.4, alpha=0.8, zorder=4.5)
     ax.scatter(*future[-1], c="#27ae60", s=30, zorder=9)
     before, after = min_fde(proposals, future), min_fde(refined, future)

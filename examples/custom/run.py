@@ -26,14 +26,19 @@ import torch
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-import gru_predictor as gp  # noqa: E402
+import gru_predictor as gp
 
-from trnet import TRNet, TwoStage, evaluate, format_table  # noqa: E402
-from trnet import jobs  # noqa: E402
-from trnet.cache import ProposalCache  # noqa: E402
-from trnet.data import load_scenes, split_scenes  # noqa: E402
-from trnet.data.sources import AV1_SPLIT  # noqa: E402
-from trnet.train import TrainConfig  # noqa: E402
+from trnet import (
+    TRNet,
+    TwoStage,
+    evaluate,
+    format_table,
+    jobs,
+)
+from trnet.cache import ProposalCache
+from trnet.data import load_scenes, split_scenes
+from trnet.data.sources import AV1_SPLIT
+from trnet.train import TrainConfig
 
 DATA = HERE.parents[1].parent / "shared" / "data"
 
@@ -55,7 +60,7 @@ def main(argv: list[str] | None = None) -> dict:
     data_spec, map_spec = f"av1:{data / 'av1'}", f"navmap:{data / 'av1-navmap'}"
     scenes, report = load_scenes(data_spec, map_spec, past=20, future=30, limit=args.limit,
                                  progress=False)
-    n_train = AV1_SPLIT[0] if len(scenes) == sum(AV1_SPLIT) else int(round(len(scenes) * 0.8))
+    n_train = AV1_SPLIT[0] if len(scenes) == sum(AV1_SPLIT) else round(len(scenes) * 0.8)
     train, held = split_scenes(scenes, n_train)  # the CLI's --split, the same sequences
     print(f"{report.summary()}: {len(train)} train / {len(held)} held out")
 

@@ -34,7 +34,7 @@ from trnet.train import TrainConfig
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from train_long import DATA, carve_validation  # noqa: E402
+from train_long import DATA, carve_validation
 
 CV_FLOOR = 3.600  # the constant-velocity floor's held-out minFDE6 (docs/results.md §1b)
 
@@ -101,8 +101,8 @@ def main() -> None:
 
 
 def format_markdown(results: dict) -> str:
-    lines = ["| HiVT epoch | first stage minFDE6 | MR6 | refined minFDE6 | change [95% CI] | "
-             "refined MR6 | change [95% CI] | in-sample / validation minFDE6 |",
+    lines = [("| HiVT epoch | first stage minFDE6 | MR6 | refined minFDE6 | change [95% CI] | "
+             "refined MR6 | change [95% CI] | in-sample / validation minFDE6 |"),
              "|---|---|---|---|---|---|---|---|"]
     for key in sorted(results):
         r = results[key]

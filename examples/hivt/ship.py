@@ -41,8 +41,8 @@ from trnet.train import TrainConfig
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "heads"))
-from run import variant_config  # noqa: E402  (examples/heads/run.py)
-from train_long import DATA, carve_validation  # noqa: E402
+from run import variant_config
+from train_long import DATA, carve_validation
 
 
 def proposals(model, scenes, indices):  # type: ignore[no-untyped-def]
