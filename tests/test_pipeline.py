@@ -65,3 +65,23 @@ def test_weights_trained_with_a_map_need_it(tmp_path, capsys):
     rc = main(["eval", "--weights", str(tmp_path), "--data", "av1:/nonexistent"])
     assert rc == 2
     assert "--map navmap:MAPDIR" in capsys.readouterr().err
+
+
+def test_every_cli_option_has_help_text():
+    """Issue 14 §4: `trnet CMD --help` explains every option of every command."""
+    import argparse
+
+    from trnet.cli import build_parser
+
+    missing = []
+
+    def walk(parser: argparse.ArgumentParser, name: str) -> None:
+        for action in parser._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for sub, sp in action.choices.items():
+                    walk(sp, f"{name} {sub}")
+            elif not action.help:
+                missing.append((name, action.option_strings or action.dest))
+
+    walk(build_parser(), "trnet")
+    assert not missing, missing

@@ -28,20 +28,25 @@ from pathlib import Path
 def _add_data_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     p.add_argument("--data", required=required, help="data spec, e.g. av1:DIR or sim:DIR")
     p.add_argument("--map", default=None, help="map spec for AV1, e.g. navmap:MAPDIR")
-    p.add_argument("--split", default="all", choices=("train", "heldout", "all"))
-    p.add_argument("--train-fraction", type=float, default=0.8)
+    p.add_argument("--split", default="all", choices=("train", "heldout", "all"),
+                   help="which scenes: the training part, the held-out part, or all (AV1: the "
+                        "first 2,400 / last 500 ids)")
+    p.add_argument("--train-fraction", type=float, default=0.8,
+                   help="the training share for --split on sources other than full AV1")
     p.add_argument("--limit", type=int, default=None,
                    help="read at most this many files (before the split)")
-    p.add_argument("--past", type=int, default=None)
-    p.add_argument("--future", type=int, default=None)
+    p.add_argument("--past", type=int, default=None,
+                   help="history steps incl. the current one (default: the weights', else 20)")
+    p.add_argument("--future", type=int, default=None,
+                   help="future steps (default: the weights', else 30)")
 
 
 def _add_train_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--epochs", type=int, default=64)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float, default=5e-4)
-    p.add_argument("--weight-decay", type=float, default=1e-4)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--epochs", type=int, default=64, help="epochs (the cosine schedule's length)")
+    p.add_argument("--batch-size", type=int, default=32, help="scenes per step")
+    p.add_argument("--lr", type=float, default=5e-4, help="AdamW learning rate")
+    p.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay")
+    p.add_argument("--seed", type=int, default=0, help="seed of initialisation and shuffling")
     p.add_argument("--no-resume", action="store_true", help="ignore an existing train state")
     p.add_argument("--extend", action="store_true",
                    help="resume a finished or running run with more --epochs on purpose")
@@ -77,11 +82,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--cache", default=None, help="train a head on this proposal cache")
     p.add_argument("--first-stage", default=None, choices=("baseline",),
                    help="train the built-in first stage on --data")
-    p.add_argument("--out", required=True)
+    p.add_argument("--out", required=True, help="output folder (the head lands in OUT/trnet)")
     _add_data_args(p, required=False)
     _add_train_args(p)
-    p.add_argument("--no-tqsa", action="store_true")
-    p.add_argument("--no-pia", action="store_true")
+    p.add_argument("--no-tqsa", action="store_true", help="a head without tube-query attention")
+    p.add_argument("--no-pia", action="store_true",
+                   help="a head without proposal-level interaction attention")
     p.add_argument("--head-option", action="append", default=[], metavar="KEY=VALUE",
                    help="any TRNetConfig field, e.g. tube_radius=30 (JSON value)")
     p.add_argument("--val-fraction", type=float, default=0.0,
@@ -93,30 +99,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--adapter", default="baseline", help=ADAPTER_HELP)
     p.add_argument("--weights", default=None,
                    help="a weights folder (weights.json, first_stage/); not for --adapter cv")
-    p.add_argument("--out", required=True)
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--out", required=True, help="the cache folder to write")
+    p.add_argument("--batch-size", type=int, default=32, help="scenes per first-stage batch")
     _add_data_args(p)
     p.set_defaults(func=cmd_cache)
 
     p = sub.add_parser("eval", help="first stage vs refined metrics")
     p.add_argument("--adapter", default=None,
                    help=ADAPTER_HELP + "; default: the one in DIR/weights.json")
-    p.add_argument("--weights", default=None)
-    p.add_argument("--cache", default=None)
+    p.add_argument("--weights", default=None,
+                   help="a weights folder (weights.json, first_stage/, trnet/) to run live")
+    p.add_argument("--cache", default=None, help="a proposal cache to evaluate --head on")
     p.add_argument("--head", default=None,
                    help="a folder from save_pretrained: the head to evaluate on --cache, or on "
                         "--adapter cv (default with --weights: DIR/trnet)")
     p.add_argument("--json", default=None, help="write the result here")
-    p.add_argument("--convention", default="argoverse", choices=("argoverse", "nuscenes"))
+    p.add_argument("--convention", default="argoverse", choices=("argoverse", "nuscenes"),
+                   help="metric convention (docs/metrics.md)")
     p.add_argument("--k", type=int, action="append", default=None,
                    help="top-k (repeatable; the first is the headline). Default 6 and 1")
-    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batch-size", type=int, default=32, help="scenes per batch")
     _add_data_args(p, required=False)
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="speed and memory, as ratios against baselines")
-    p.add_argument("--quick", action="store_true")
-    p.add_argument("--json", default=None)
+    p.add_argument("--quick", action="store_true", help="smaller sizes and fewer repetitions")
+    p.add_argument("--json", default=None, help="write the measurements here")
     p.add_argument("--hivt", action="store_true", help="also HiVT-64 alone vs TwoStage(HiVT-64)")
     p.add_argument("--cache", default=None, help="with --head: a head's throughput on this cache")
     p.add_argument("--head", default=None, help="a TRNet folder (trnet.safetensors + config)")
@@ -131,9 +139,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="FILE: writes FILE.pt2 and FILE.onnx")
     p.add_argument("--preset", default=None, choices=("av1", "nuscenes"),
                    help="dense-mode caps measured for that dataset (default: the head's)")
-    p.add_argument("--tube-k", type=int, default=None)
-    p.add_argument("--group-k", type=int, default=None)
-    p.add_argument("--tube-candidates", type=int, default=None)
+    p.add_argument("--tube-k", type=int, default=None,
+                   help="tube points kept per proposal (default: the preset's or the head's)")
+    p.add_argument("--group-k", type=int, default=None,
+                   help="neighbour proposals kept per proposal (default: the preset's)")
+    p.add_argument("--tube-candidates", type=int, default=None,
+                   help="map points pre-selected per target before the exact tube test")
     p.add_argument("--no-onnx", action="store_true", help="only the .pt2 program")
     p.set_defaults(func=cmd_export)
 
@@ -180,7 +191,7 @@ def load_split(args: argparse.Namespace, past: int, future: int):  # type: ignor
         if kind == "av1" and len(scenes) == sum(AV1_SPLIT):
             n_train = AV1_SPLIT[0]
         else:
-            n_train = int(round(len(scenes) * args.train_fraction))
+            n_train = round(len(scenes) * args.train_fraction)
         train, held = split_scenes(scenes, n_train)  # natural id order
         scenes = train if args.split == "train" else held
     if not scenes:
@@ -214,7 +225,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             overrides[k] = json.loads(v)
         hcfg = jobs.head_config_for(cache, **overrides)
         n = len(cache)
-        n_val = int(round(n * args.val_fraction))
+        n_val = round(n * args.val_fraction)
         idx = list(range(n - n_val))
         jobs.train_head(cache, args.out, hcfg, tcfg, indices=idx,
                         val_indices=list(range(n - n_val, n)) or None,

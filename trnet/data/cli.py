@@ -75,7 +75,7 @@ def add_data_parser(subparsers: Any) -> argparse.ArgumentParser:
     p = sub.add_parser("sim", help="simulate scenes with highway-env (pip install trnet[sim])")
     p.add_argument("--scenes", type=int, required=True, help="number of scenes")
     p.add_argument("--out", required=True, help="output folder (trnet.data.store format)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=int, default=0, help="seed of the first simulated scene")
     p.add_argument("--envs", nargs="+", choices=ENV_NAMES, default=list(ENV_NAMES),
                    help="scenarios, used round-robin (default: all three)")
     p.add_argument("--past", type=int, default=20, help="past steps incl. the current one")
@@ -89,18 +89,20 @@ def add_data_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--ego", choices=("idm", "random"), default="idm",
                    help="the env's controlled vehicle: IDM like the others, or random actions")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run_sim)
 
     a = sub.add_parser("av2", help="convert Argoverse 2 scenarios (pip install trnet[av2])")
     a.add_argument("src", help="folder with scenario_*.parquet + log_map_archive_*.json")
     a.add_argument("--out", required=True, help="output folder (trnet.data.store format)")
-    a.add_argument("--targets", choices=("focal", "scored"), default="focal")
-    a.add_argument("--current-index", type=int, default=49)
+    a.add_argument("--targets", choices=("focal", "scored"), default="focal",
+                   help="the focal track only, or every scored track")
+    a.add_argument("--current-index", type=int, default=49,
+                   help="the step that is 'now' (AV2: 49 of 110, 5 s of history)")
     a.add_argument("--allow-no-map", action="store_true",
                    help="keep scenarios without a map file (with an empty map)")
     a.add_argument("--limit", type=int, default=None, help="read at most this many files")
-    a.add_argument("--overwrite", action="store_true")
-    a.add_argument("--no-progress", action="store_true")
+    a.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    a.add_argument("--no-progress", action="store_true", help="no progress bar")
     a.set_defaults(func=run_av2)
     return data
