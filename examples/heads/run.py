@@ -71,6 +71,9 @@ def main() -> None:
     ap.add_argument("--convention", default="argoverse", choices=("argoverse", "nuscenes"))
     ap.add_argument("--k", type=int, action="append", default=None)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--held-cache", default=None,
+                    help="evaluate on this cache instead (then every scene of --cache trains; "
+                         "the simulated set keeps its held-out scenes in their own cache)")
     ap.add_argument("--val", default=None, metavar="START:END",
                     help="validation scenes START..END-1 of the cache (the held-out ones are "
                          "those after END); default every 10th of the training scenes")
@@ -81,6 +84,9 @@ def main() -> None:
     extra = {k: json.loads(v) for k, v in (kv.split("=", 1) for kv in args.head_option)}
     ks = tuple(args.k or (6, 1))
     train, held = list(range(args.train)), list(range(args.train, len(cache)))
+    held_cache = ProposalCache(args.held_cache) if args.held_cache else cache
+    if args.held_cache:
+        held = list(range(len(held_cache)))
     val = None
     if args.val:
         a, b = (int(x) for x in args.val.split(":"))
@@ -117,14 +123,14 @@ def main() -> None:
     # against today's head, and against the one-stage identity head (what a cascade adds)
     pairs = [(base, n) for base in ("legacy", "identity") if base in heads
              for n in heads if n not in ("legacy", base)]
-    per_head, results["paired"] = jobs.evaluate_heads(heads, cache, held, args.convention, ks,
-                                                      pairs=pairs)
+    per_head, results["paired"] = jobs.evaluate_heads(heads, held_cache, held, args.convention,
+                                                      ks, pairs=pairs)
     results["heads"] = per_head
     results["params"] = {n: sum(p.numel() for p in h.parameters()) for n, h in heads.items()}
     results["heldout_seconds"] = {}  # inference over the held-out scenes, one head at a time
     for name, h in heads.items():
         t0 = time.time()
-        jobs.cache_metrics({name: h}, cache, held, args.convention, ks)
+        jobs.cache_metrics({name: h}, held_cache, held, args.convention, ks)
         results["heldout_seconds"][name] = time.time() - t0
     work.mkdir(parents=True, exist_ok=True)
     results_path.write_text(json.dumps(results, indent=2) + "\n")
