@@ -29,12 +29,11 @@ from trnet.adapters.hivt.first_stage import make_batcher
 
 from trnet import TRNet, jobs
 from trnet.cache import ProposalCache
-from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
 from trnet.train import TrainConfig
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
-from train_long import DATA, carve_validation
+from train_long import DATA, chain_order
 
 CV_FLOOR = 3.600  # the constant-velocity floor's held-out minFDE6 (docs/results.md §1b)
 
@@ -51,17 +50,10 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     work, data = Path(args.work), Path(args.data)
-    scenes, report = load_scenes(f"av1:{data / 'av1'}", f"navmap:{data / 'av1-navmap'}",
-                                 past=20, future=30, progress=False)
-    train, held = split_scenes(scenes, AV1_SPLIT[0])
-    fit_set, val = carve_validation(train)
-    ordered = fit_set + val + held  # cache order: fit, validation, held out
-    n_fit, n_val = len(fit_set), len(val)
-    fit_idx = list(range(n_fit))
-    val_idx = list(range(n_fit, n_fit + n_val))
-    held_idx = list(range(n_fit + n_val, len(ordered)))
-    print(f"{report.summary()}; fit {n_fit} / validation {n_val} / held out {len(held)}",
-          flush=True)
+    ordered, parts, report = chain_order(data)  # cache order: fit, validation, held out
+    fit_idx, val_idx, held_idx = parts["fit"], parts["val"], parts["held"]
+    print(f"{report.summary()}; fit {len(fit_idx)} / validation {len(val_idx)} / held out "
+          f"{len(held_idx)}", flush=True)
     results_path = work / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
     for e in (int(x) for x in args.epochs.split(",")):

@@ -35,14 +35,13 @@ from trnet.adapters.hivt.first_stage import make_batcher
 
 from trnet import TRNet, jobs
 from trnet.cache import ProposalCache, write_cache
-from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
 from trnet.train import TrainConfig
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent / "heads"))
 from run import variant_config
-from train_long import DATA, carve_validation
+from train_long import DATA, chain_order
 
 
 def proposals(model, scenes, indices):  # type: ignore[no-untyped-def]
@@ -76,17 +75,13 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     work, data = Path(args.work), Path(args.data)
-    scenes, report = load_scenes(f"av1:{data / 'av1'}", f"navmap:{data / 'av1-navmap'}",
-                                 past=20, future=30, progress=False)
-    train, held = split_scenes(scenes, AV1_SPLIT[0])
-    fit_set, val = carve_validation(train)
-    ordered = fit_set + val + held
-    n_fit, n_val = len(fit_set), len(val)
-    fit_idx, val_idx = list(range(n_fit)), list(range(n_fit, n_fit + n_val))
-    held_idx = list(range(n_fit + n_val, len(ordered)))
+    ordered, parts, report = chain_order(data)  # fit, validation, held out
+    fit_idx, val_idx, held_idx = parts["fit"], parts["val"], parts["held"]
+    n_fit, n_val = len(fit_idx), len(val_idx)
+    fit_ids = sorted(s.scene_id for s in ordered[:n_fit])
     final_path = Path(args.run) / "epochs" / f"epoch-{args.epoch:03d}.safetensors"
     final = load_safetensors(final_path)
-    print(f"{report.summary()}; fit {n_fit} / validation {n_val} / held out {len(held)}",
+    print(f"{report.summary()}; fit {n_fit} / validation {n_val} / held out {len(held_idx)}",
           flush=True)
 
     caches = {"in_sample": work / "cache-in-sample", "out_of_fold": work / "cache-oof"}
@@ -118,7 +113,7 @@ def main() -> None:
     heads = {}
     for name, cdir in caches.items():
         cache = ProposalCache(cdir)
-        if sorted(cache.scene_ids[:n_fit]) != sorted(s.scene_id for s in fit_set):
+        if sorted(cache.scene_ids[:n_fit]) != fit_ids:
             raise SystemExit(f"{cdir}: its first {n_fit} scenes are not the fitted ones")
         out = work / f"head-{name}"
         extra = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.head_option)}

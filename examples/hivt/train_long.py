@@ -63,6 +63,20 @@ def carve_validation(train: list) -> tuple[list, list]:
 
 
 @torch.no_grad()
+def chain_order(data: Path) -> tuple[list, dict, object]:
+    """All 2,900 sequences in cache order (fit, validation, held out) with the index lists of the
+    three parts (``{"fit", "val", "held"}``) and the reader's skip report."""
+    scenes, report = load_scenes(f"av1:{data / 'av1'}", f"navmap:{data / 'av1-navmap'}",
+                                 past=20, future=30, progress=False)
+    train, held = split_scenes(scenes, AV1_SPLIT[0])
+    fit_set, val = carve_validation(train)
+    ordered = fit_set + val + held
+    n_fit, n_val = len(fit_set), len(val)
+    parts = {"fit": list(range(n_fit)), "val": list(range(n_fit, n_fit + n_val)),
+             "held": list(range(n_fit + n_val, len(ordered)))}
+    return ordered, parts, report
+
+
 def evaluate_hivt(model: HiVT, adapter: HiVTAdapter, scenes: list, batch_size: int = 32) -> dict:
     """HiVT's own loss (eval mode) and the Argoverse metrics of its targets, computed in each
     target's own frame (the metrics are invariant to the frame change)."""

@@ -87,20 +87,15 @@ def load_scenes(spec: str, map_spec: str | None = None, past: int = 20, future: 
         from trnet.data.scenarionet import read_scenarionet_dir
         return read_scenarionet_dir(path, past=past, future=future, limit=limit,
                                     progress=progress, **options)
-    if kind == "compact":
-        from trnet.data.compact import load_compact
+    if kind in ("compact", "scenes"):  # trnet's own stores: no reader options
         if options:
-            raise TypeError(f"compact:FILE takes no reader options, got {sorted(options)}")
-        scenes, report = load_compact(path)
-        if limit is not None:
-            scenes = scenes[:limit]
-            report.kept = len(scenes)
-        return scenes, report
-    if kind == "scenes":
-        from trnet.data.store import load_scenes_dir
-        if options:
-            raise TypeError(f"scenes:DIR takes no reader options, got {sorted(options)}")
-        scenes, report = load_scenes_dir(path)
+            raise TypeError(f"{kind}:{'FILE' if kind == 'compact' else 'DIR'} takes no reader "
+                            f"options, got {sorted(options)}")
+        if kind == "compact":
+            from trnet.data.compact import load_compact as load
+        else:
+            from trnet.data.store import load_scenes_dir as load
+        scenes, report = load(path)
         if limit is not None:
             scenes = scenes[:limit]
             report.kept = len(scenes)
