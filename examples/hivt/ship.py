@@ -58,6 +58,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--run", required=True, help="the long run's folder (epochs/epoch-NNN)")
     ap.add_argument("--epoch", type=int, required=True, help="0-based epoch of the final model")
+    ap.add_argument("--final", default=None,
+                    help="the final model's weights file instead of RUN/epochs/epoch-NNN (e.g. "
+                         "trnet/assets/hivt/first_stage/hivt.safetensors when RUN is lost)")
     ap.add_argument("--folds", required=True, help="the two --fold K/2 run folders, K = 0, 1")
     ap.add_argument("--fold-epoch", type=int, default=None,
                     help="0-based epoch of each fold model (default: its last)")
@@ -79,7 +82,8 @@ def main() -> None:
     fit_idx, val_idx, held_idx = parts["fit"], parts["val"], parts["held"]
     n_fit, n_val = len(fit_idx), len(val_idx)
     fit_ids = sorted(s.scene_id for s in ordered[:n_fit])
-    final_path = Path(args.run) / "epochs" / f"epoch-{args.epoch:03d}.safetensors"
+    final_path = (Path(args.final) if args.final else
+                  Path(args.run) / "epochs" / f"epoch-{args.epoch:03d}.safetensors")
     final = load_safetensors(final_path)
     print(f"{report.summary()}; fit {n_fit} / validation {n_val} / held out {len(held_idx)}",
           flush=True)
