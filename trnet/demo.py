@@ -124,10 +124,8 @@ def run(out_dir: str | Path = "trnet-demo", sim: bool = False, train: bool = Fal
         title = "HiVT-64 + TRNet on held-out Argoverse 1 sequences"
     head = TRNet.from_pretrained(weights / "trnet")
     panels = Panels()
-    result = jobs.evaluate_batches(first.predictor, first.adapter, head,
-                                   jobs.scene_batches(held_s, first.make_batch, 32),
-                                   progress=progress, total=-(-len(held_s) // 32),
-                                   on_batch=panels.collect)
+    result = jobs.evaluate_two_stage(first, head, held_s, progress=progress,
+                                     on_batch=panels.collect)
     result["weights"] = str(weights)
     result["data"] = "simulated" if sim else "av1"
     print(jobs.format_table(result))

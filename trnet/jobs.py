@@ -514,12 +514,14 @@ def evaluate_batches(predictor: nn.Module, adapter: Any, head: nn.Module | None,
 
 def evaluate_two_stage(first: FirstStage, head: TRNet | None, scenes: Sequence[Scene],
                        convention: str = "argoverse", ks: Sequence[int] = (6, 1),
-                       batch_size: int = 32, progress: bool = True) -> dict:
+                       batch_size: int = 32, progress: bool = True,
+                       on_batch: Callable[..., None] | None = None) -> dict:
     """Run both stages on ``scenes`` (no cache) and compare them; ``head=None`` evaluates the
-    first stage alone (``"refined": None``)."""
+    first stage alone (``"refined": None``); ``on_batch`` as in :func:`evaluate_batches`."""
     return evaluate_batches(first.predictor, first.adapter, head,
                             scene_batches(scenes, first.make_batch, batch_size), convention, ks,
-                            progress, total=math.ceil(len(scenes) / batch_size))
+                            progress, total=math.ceil(len(scenes) / batch_size),
+                            on_batch=on_batch)
 
 
 def format_table(result: dict) -> str:
