@@ -52,7 +52,8 @@ def test_dense_equals_edges_when_nothing_is_truncated(seed, stages, score_head, 
     edges = head(p, seed=seed, **kw)
     tube, group = largest_tube_and_group(p, s, edges)
     m_dense = as_mode(edges, attention="dense", tube_k=max(1, tube), group_k=max(1, group),
-                      tube_candidates=s.num_points)
+                      tube_candidates=s.num_points,
+                      group_candidates=max(group, p.num_agents * p.num_modes))
     with torch.no_grad():
         a, b = edges(p, s), m_dense(p, s)
     for x, y in ((a.trajectories, b.trajectories), (a.scales, b.scales), (a.scores, b.scores),
@@ -69,7 +70,8 @@ def test_dense_with_truncated_tubes_equals_max_tube_points(seed, k):
     assert int(tube_mask_reference(p.trajectories, s.points, 8.0).sum(-1).max()) > k
     _, group = largest_tube_and_group(p, s, edges)
     m_dense = as_mode(edges, attention="dense", max_tube_points=None, tube_k=k,
-                      group_k=max(1, group), tube_candidates=s.num_points)
+                      group_k=max(1, group), tube_candidates=s.num_points,
+                      group_candidates=max(group, p.num_agents * p.num_modes))
     with torch.no_grad():
         a, b = edges(p, s), m_dense(p, s)
     assert torch.allclose(a.trajectories, b.trajectories, atol=1e-5, rtol=0)
@@ -109,26 +111,36 @@ def test_lower_bound_never_exceeds_the_distance():
     assert bool((dense.tube_lower_bound(own, pts) <= d + 1e-9).all())
 
 
-@settings(max_examples=20, deadline=None)
-@given(seed=st.integers(0, 10_000), k=st.integers(1, 10))
-def test_group_slots_are_the_nearest_grouped_proposals(seed, k):
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), k=st.integers(1, 10), candidates=st.integers(1, 14))
+def test_group_slots_are_the_nearest_grouped_proposals(seed, k, candidates):
     p, _ = random_inputs(B=2, N=4, M=3, F=6, seed=seed, spread=4.0)
     ref = group_mask_reference(p.trajectories, p.scores, 6.0, 0.2)  # [B,N,M,N,M]
     b = torch.arange(2).repeat_interleave(4)
     n = torch.arange(4).repeat(2)
     own = p.trajectories[b, n]
     agent, mode, valid = dense.nearest_group_proposals(own, p.trajectories, p.scores,
-                                                       p.agent_mask, b, n, 6.0, 0.2, k)
+                                                       p.agent_mask, b, n, 6.0, 0.2, k,
+                                                       candidates=candidates)
     for t in range(8):
+        keys = p.trajectories[b[t]]  # [N,M,F,2]
+        d = (keys[None] - own[t, :, None, None]).norm(dim=-1).amin(-1)  # [M,N,M]
+        grouped = ref[b[t], n[t]]  # [M,N,M]
+        union = grouped.any(0)
+        # the candidates: the `candidates` grouped proposals nearest to any of the modes
+        by_union = torch.where(union, torch.where(grouped, d, torch.inf).amin(0), torch.inf)
+        keep = torch.zeros_like(union)
+        keep.view(-1)[by_union.flatten().argsort()[:candidates]] = True
+        keep &= union
         for m in range(3):
-            keys = p.trajectories[b[t]]  # [N,M,F,2]
-            d = (keys - own[t, m]).norm(dim=-1).amin(-1)  # [N,M]
-            grouped = ref[b[t], n[t], m]
-            want = d[grouped].sort().values[:k]
-            assert int(valid[t, m].sum()) == min(k, int(grouped.sum()))
+            allowed = grouped[m] & keep
+            want = d[m][allowed].sort().values[:k]
+            assert int(valid[t, m].sum()) == min(k, int(allowed.sum()))
             sel_a, sel_m = agent[t, m][valid[t, m]], mode[t, m][valid[t, m]]
-            assert bool(grouped[sel_a, sel_m].all())
-            assert torch.allclose(d[sel_a, sel_m].sort().values, want, atol=1e-9)
+            assert bool(allowed[sel_a, sel_m].all())
+            assert torch.allclose(d[m][sel_a, sel_m].sort().values, want, atol=1e-9)
+            if int(union.sum()) <= candidates:  # no truncation: the whole group (Algorithm 2)
+                assert int(valid[t, m].sum()) == min(k, int(grouped[m].sum()))
 
 
 def test_dense_attention_equals_projected_keys_and_values():

@@ -14,11 +14,13 @@ from helpers import perturb
 from trnet import TRNet, TRNetConfig
 from trnet.export import (
     DeployableHead,
+    MaskDeployableHead,
     OnnxHead,
     example_inputs,
     export,
     graph_inputs,
     load_program,
+    target_indices,
 )
 from trnet.types import Proposals, SceneContext
 
@@ -37,29 +39,103 @@ def max_diff(a, b) -> float:
 
 
 def eager(head: TRNet, inputs) -> tuple[torch.Tensor, ...]:
-    """The eager head on the graph's inputs, its outputs in the graph's order."""
-    (traj, scores, feats, origins, headings, am, tm, pts, types, pm) = inputs
+    """The eager head on the graph's inputs (either form), its outputs in the graph's order:
+    ``[B,N,...]`` for the mask form, the listed targets' rows ``[B,T,...]`` for the index form
+    (invalid rows: zeros, scale 1, logit 0, score 1/M)."""
+    if len(inputs) == 10:
+        (traj, scores, feats, origins, headings, am, tm, pts, types, pm) = inputs
+        index = None
+    else:
+        (traj, scores, feats, origins, headings, am, index, tv, pts, types, pm) = inputs
+        B, N = am.shape
+        ok = tv & (index >= 0) & (index < N)
+        idx = index.clamp(0, N - 1)
+        ok = ok & am.gather(1, idx)
+        tm = torch.zeros(B, N, dtype=torch.bool)
+        for b in range(B):
+            tm[b, idx[b][ok[b]]] = True
     p = Proposals(traj, scores, feats, origins, headings, am, tm & am)
     with torch.no_grad():
         r = head.eval()(p, SceneContext(pts, types, pm))
-    return r.trajectories, r.scales, r.logits, r.scores
+    out = (r.trajectories, r.scales, r.logits, r.scores)
+    if index is None:
+        return out
+    rows = [torch.stack([x[b, idx[b]] for b in range(B)]) for x in out]
+    M = traj.shape[2]
+    fill = (0.0, 1.0, 0.0, 1.0 / M)
+    v = ok
+    return tuple(torch.where(v.reshape(*v.shape, *[1] * (x.dim() - 2)), x, f)
+                 for x, f in zip(rows, fill))
+
+
+def small_head() -> TRNet:
+    torch.manual_seed(0)
+    cfg = TRNetConfig(16, 3, 8, d_model=32, num_heads=4, tube_radius=[8.0, 5.0], num_stages=2,
+                      group_distance=6.0, attention="dense", tube_k=12, group_k=6,
+                      tube_candidates=24, group_candidates=12)
+    return perturb(TRNet(cfg)).eval()
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    torch.manual_seed(0)
-    cfg = TRNetConfig(16, 3, 8, d_model=32, num_heads=4, tube_radius=[8.0, 5.0], num_stages=2,
-                      group_distance=6.0, attention="dense", tube_k=12, group_k=6,
-                      tube_candidates=24)
-    head = perturb(TRNet(cfg)).eval()
-    paths = export(head, tmp_path_factory.mktemp("export") / "head.pt2")
-    return head, paths
+    head = small_head()
+    return head, export(head, tmp_path_factory.mktemp("export") / "head.pt2", targets="mask")
+
+
+@pytest.fixture(scope="module")
+def exported_index(tmp_path_factory):
+    head = small_head()
+    return head, export(head, tmp_path_factory.mktemp("export_index") / "head.pt2")
+
+
+@pytest.mark.parametrize("B,N,T,L", [(2, 5, 3, 64), (1, 1, 1, 1), (1, 9, 1, 300), (3, 2, 4, 7),
+                                     (2, 6, 6, 40)])
+def test_index_program_and_onnx_reproduce_the_eager_head(exported_index, B, N, T, L):
+    """The default graph: only the listed targets are refined; padded rows, padded agents, a
+    target listed twice and an out-of-range index are all handled."""
+    head, paths = exported_index
+    g = torch.Generator().manual_seed(B * 10 + N)
+    x = list(example_inputs(head, B=B, N=N, L=L, seed=B * 100 + N, targets="index", T=T))
+    x[6] = torch.randint(0, N, (B, T), generator=g)  # repeats when T > N or by chance
+    x[7] = torch.rand(B, T, generator=g) < 0.8
+    x[7][0, 0] = True
+    x[5] = x[5].clone()
+    x[5][-1, -1] = N == 1  # a padded agent (unless it is the only one)
+    if T > 1:
+        x[6][-1, -1] = N + 3  # out of range: an invalid row
+    x[10] = x[10].clone()
+    x[10][:, -1] = L == 1
+    want = eager(head, x)
+    got_program = load_program(paths["program"])(*x)
+    got_onnx = OnnxHead(paths["onnx"])(*x)
+    assert got_program[0].shape == (B, T, 3, 8, 2)
+    assert close(want, got_program), max_diff(want, got_program)
+    assert close(want, got_onnx), max_diff(want, got_onnx)
+
+
+def test_index_and_mask_forms_agree():
+    head = small_head()
+    index_head, mask_head = DeployableHead(head), MaskDeployableHead(head)
+    x = example_inputs(mask_head, B=3, N=7, L=80, seed=5)
+    tm = x[6].clone()
+    tm[0] = False  # a scene without targets
+    tm[1, ::2] = False
+    x = (*x[:6], tm, *x[7:])
+    index, valid = target_indices(tm, x[5])
+    assert index.shape[1] == int((tm & x[5]).sum(1).max())
+    with torch.no_grad():
+        full = mask_head(*x)
+        rows = index_head(*x[:6], index, valid, *x[7:])
+    for a, b in zip(full, rows):
+        picked = torch.stack([a[i, index[i]] for i in range(3)])
+        assert torch.allclose(picked[valid], b[valid], atol=1e-5)
+    assert torch.equal(rows[3][~valid], torch.full_like(rows[3][~valid], 1 / 3))
 
 
 @pytest.mark.parametrize("B,N,L", [(2, 5, 64), (1, 1, 1), (1, 9, 300), (3, 2, 7)])
 def test_program_and_onnx_reproduce_the_eager_head(exported, B, N, L):
     head, paths = exported
-    x = list(example_inputs(head, B=B, N=N, L=L, seed=B * 100 + N))
+    x = list(example_inputs(head, B=B, N=N, L=L, seed=B * 100 + N, targets="mask"))
     x[6] = torch.rand(B, N, generator=torch.Generator().manual_seed(N)) < 0.6  # some targets
     x[5] = x[5].clone()
     x[5][-1, -1] = N == 1  # a padded agent (unless it is the only one)
@@ -78,9 +154,9 @@ def test_program_and_onnx_reproduce_the_eager_head(exported, B, N, L):
 def test_deployable_head_runs_an_edge_mode_head_in_the_dense_mode():
     torch.manual_seed(1)
     head = perturb(TRNet(TRNetConfig(16, 3, 8, d_model=32, num_heads=4, tube_radius=8.0)))
-    module = DeployableHead(head, tube_k=64, group_k=16, tube_candidates=64)
+    module = MaskDeployableHead(head, tube_k=64, group_k=16, tube_candidates=64)
     assert module.config.attention == "dense" and head.config.attention == "edges"
-    x = example_inputs(head, B=2, N=4, L=60)
+    x = example_inputs(head, B=2, N=4, L=60, targets="mask")
     with torch.no_grad():
         assert close(eager(head, x), module(*x))  # nothing truncated at these caps
 
@@ -110,14 +186,16 @@ def caps_without_truncation(head: TRNet, p: Proposals, scene: SceneContext) -> d
         refined = head.eval()(every, scene)
     inputs = [every] + [every.replace(trajectories=r.trajectories, scores=r.scores)
                         for r in (refined.stages or ())[:-1]]
-    caps = {"tube_k": 1, "group_k": 1, "tube_candidates": 1}
+    caps = {"tube_k": 1, "group_k": 1, "tube_candidates": 1, "group_candidates": 1}
     for k, q in enumerate(inputs):
         sizes = neighbour_sizes(head.config, q, scene, all_agents=True, stage=k)
-        tube = int(sizes["tube"].max())
+        tube, group = int(sizes["tube"].max()), int(sizes["group"].max())
         caps = {"tube_k": max(caps["tube_k"], tube),
-                "group_k": max(caps["group_k"], int(sizes["group"].max())),
+                "group_k": max(caps["group_k"], group),
                 "tube_candidates": max(caps["tube_candidates"], tube,
-                                       int(sizes["candidates"].max()))}
+                                       int(sizes["candidates"].max())),
+                "group_candidates": max(caps["group_candidates"], group,
+                                        int(sizes["group_candidates"].max()))}
     return caps
 
 

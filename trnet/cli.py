@@ -8,7 +8,8 @@
     trnet eval --adapter NAME --weights DIR --data SPEC [--map SPEC] --json OUT.json
     trnet eval --cache CACHE --head DIR --json OUT.json
     trnet bench [--quick] [--latency]
-    trnet export --head DIR --out FILE [--preset av1|nuscenes]   a .pt2 program and ONNX file
+    trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask]
+                                                                a .pt2 program and ONNX file
 
 Data specs: ``av1:DIR``, ``av2:DIR``, ``scenarionet:DIR``, ``sim:DIR``, ``scenes:DIR``, ``compact:FILE``; map spec
 ``navmap:MAPDIR``. ``--split`` picks ``train``, ``heldout`` or ``all`` scenes: Argoverse 1 uses
@@ -145,6 +146,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="neighbour proposals kept per proposal (default: the preset's)")
     p.add_argument("--tube-candidates", type=int, default=None,
                    help="map points pre-selected per target before the exact tube test")
+    p.add_argument("--group-candidates", type=int, default=None,
+                   help="neighbour proposals pre-selected per target (shared by its modes)")
+    p.add_argument("--targets", default="index", choices=("index", "mask"),
+                   help="index: target_index/target_valid [B,T] in, [B,T,...] out (cost follows "
+                        "T); mask: target_mask [B,N] in, every agent slot refined")
     p.add_argument("--no-onnx", action="store_true", help="only the .pt2 program")
     p.set_defaults(func=cmd_export)
 
@@ -346,8 +352,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     from trnet.export import export
 
     paths = export(args.head, args.out, onnx=not args.no_onnx, preset=args.preset,
-                   tube_k=args.tube_k, group_k=args.group_k,
-                   tube_candidates=args.tube_candidates)
+                   targets=args.targets, tube_k=args.tube_k, group_k=args.group_k,
+                   tube_candidates=args.tube_candidates,
+                   group_candidates=args.group_candidates)
     for path in paths.values():
         print(f"wrote {path}")
     return 0

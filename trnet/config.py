@@ -102,12 +102,15 @@ class TRNetConfig:
             nearest grouped neighbour proposals, padded with masks (:mod:`trnet.dense`). Both
             use the same weights, so a head trained in one mode runs in the other; when no tube
             or group exceeds its cap (and no target has more than ``tube_candidates``
-            candidate points) they agree to float rounding, otherwise dense equals edges with
+            candidate points or ``group_candidates`` grouped proposals) they agree to float rounding, otherwise dense equals edges with
             ``max_tube_points=tube_k`` (and the nearest ``group_k`` grouped proposals).
         tube_k: ``K``, tube points kept per proposal in the dense mode.
         group_k: ``G``, grouped neighbour proposals kept per proposal in the dense mode.
         tube_candidates: ``P``, candidate points kept per target (by a lower bound of their
             distance, over all modes) before the exact distances; ``None``: ``2 * tube_k``.
+        group_candidates: ``Q``, candidate neighbour proposals kept per target (those grouped
+            with any of its modes, nearest first); their keys and values are computed once and
+            shared by the target's modes. ``None``: ``2 * group_k``.
         memory_budget_mb: the forward pass refines its targets in chunks whose estimated
             working memory stays under this many MiB (``None``: all targets at once). The
             estimate is exact in the dense mode, and assumes tubes of at most 10% of the map
@@ -142,6 +145,7 @@ class TRNetConfig:
     tube_k: int = 64
     group_k: int = 48
     tube_candidates: int | None = None
+    group_candidates: int | None = None
     memory_budget_mb: float | None = 1024.0
 
     def __post_init__(self) -> None:
@@ -164,6 +168,12 @@ class TRNetConfig:
                 or self.tube_candidates < self.tube_k):
             raise ValueError(f"TRNetConfig.tube_candidates: expected None or an int >= tube_k="
                              f"{self.tube_k}, got {self.tube_candidates!r}")
+        if self.group_candidates is not None and (
+                isinstance(self.group_candidates, bool)
+                or not isinstance(self.group_candidates, int)
+                or self.group_candidates < self.group_k):
+            raise ValueError(f"TRNetConfig.group_candidates: expected None or an int >= group_k="
+                             f"{self.group_k}, got {self.group_candidates!r}")
         if self.memory_budget_mb is not None:
             if _non_negative("TRNetConfig.memory_budget_mb", self.memory_budget_mb) == 0:
                 raise ValueError("TRNetConfig.memory_budget_mb: expected a number > 0 or None, "
@@ -205,6 +215,10 @@ class TRNetConfig:
     def num_tube_candidates(self) -> int:
         """``P`` of the dense mode."""
         return 2 * self.tube_k if self.tube_candidates is None else self.tube_candidates
+
+    def num_group_candidates(self) -> int:
+        """``Q`` of the dense mode."""
+        return 2 * self.group_k if self.group_candidates is None else self.group_candidates
 
     def stage_loss_weight(self, stage: int) -> float:
         w = self.stage_loss_weights

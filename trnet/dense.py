@@ -2,20 +2,24 @@
 attention over them.
 
 Every tensor here has a shape fixed by the ``T`` targets, ``M`` modes, ``F`` steps, ``N`` agents,
-``L`` map points and the caps ``K`` (``tube_k``), ``G`` (``group_k``) and ``P``
-(``tube_candidates``); no shape depends on the data's values, so a stage built from these
+``L`` map points and the caps ``K`` (``tube_k``), ``G`` (``group_k``), ``P``
+(``tube_candidates``) and ``Q`` (``group_candidates``); no shape depends on the data's values, so a stage built from these
 functions exports (``torch.export``, ONNX) with dynamic batch, agents and map points.
 
 Memory: no ``[T,M,F,L]`` tensor is ever built. Distances are running minima over the small static
-axes (window centres, waypoints), so the largest temporaries are ``[T,L]`` and ``[T,M,P]``.
+axes (window centres, waypoints), so the largest temporaries are ``[T,L]``, ``[T,M,P]`` and ``[T,M,N*M]``.
 
 * :func:`nearest_tube_points`: each proposal's ``K`` nearest map points inside its tube (by the
   distance to the proposal's nearest waypoint, as ``max_tube_points`` ranks them). A cheap lower
   bound (window disks of all ``M`` modes) first keeps each target's ``P`` best candidates; when no
   target has more than ``P`` points with a lower bound inside the radius, and no tube more than
   ``K`` points, the result is exactly the edge-list tube.
-* :func:`nearest_group_proposals`: each proposal's ``G`` nearest grouped neighbour proposals
-  (Algorithm 2's condition, ranked by the same min-over-steps distance).
+* :func:`group_candidates` / :func:`select_group`: each target's ``Q`` candidate neighbour
+  proposals (``group_candidates``: those grouped with any of its modes, nearest first), and per
+  mode a mask of its ``G`` nearest grouped ones (Algorithm 2's condition, ranked by the same
+  min-over-steps distance). Keys and values are computed once per (target, candidate), shared
+  by the target's modes; exact when no target has more than ``Q`` grouped proposals and no mode
+  more than ``G``. :func:`nearest_group_proposals` is the same selection as slots.
 * :func:`dense_attention`: attention of each query over its slots, with a mask, computed without
   projecting every slot's key and value (see its docstring).
 """
@@ -30,6 +34,7 @@ from torch import Tensor, nn
 
 WINDOWS = 6  # window disks per mode in the lower bound (each of about F/6 waypoints)
 MARGIN = 1e-4  # metres added to the radius in the lower-bound test (float rounding)
+EXP_FLOOR = -80.0  # shifted attention logits are clamped here before exp (see dense_attention)
 
 
 def _pad(x: Tensor, n: int, dim: int, value: float) -> Tensor:
@@ -161,25 +166,22 @@ def nearest_tube_points(traj: Tensor, points: Tensor, point_mask: Tensor, radius
             torch.where(valid, torch.gather(nearest, 2, slot), 0))
 
 
-def nearest_group_proposals(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tensor,
-                            b_idx: Tensor, n_idx: Tensor, distance: float, min_score: float,
-                            k: int) -> tuple[Tensor, Tensor, Tensor]:
-    """Each proposal's ``k`` nearest grouped neighbour proposals (Algorithm 2).
+def group_distances(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tensor,
+                    b_idx: Tensor, n_idx: Tensor, distance: float, min_score: float) -> Tensor:
+    """``[T,M,N*M]``: the squared distance ``min_f ||own_f - traj_f||**2`` from each of the
+    targets' proposals to every proposal ``(agent, mode)`` of its scene (flattened
+    ``agent * M + mode``), ``inf`` where Algorithm 2 does not group them: the same agent, an
+    invalid one, a score not above ``min_score``, or not closer than ``distance``.
 
-    Args:
-        own: ``[T,M,F,2]`` the targets' proposals; traj ``[B,N,M,F,2]``, scores ``[B,N,M]``,
-            agent_mask ``[B,N]`` every agent's; ``b_idx, n_idx [T]`` the targets.
-
-    Returns ``agent [T,M,G]``, ``mode [T,M,G]`` (0 in an empty slot) and ``valid [T,M,G]``:
-    neighbour proposal ``(agent, mode)`` is grouped with the query iff it is another valid agent,
-    its score is above ``min_score`` and ``min_f ||own_f - traj_f||**2 < distance**2``.
-    """
+    Args: ``own [T,M,F,2]`` the targets' proposals; ``traj [B,N,M,F,2]``, ``scores [B,N,M]``,
+    ``agent_mask [B,N]`` every agent's; ``b_idx, n_idx [T]`` the targets. A running minimum over
+    ``F``, x and y apart: no ``[T,M,N*M,F]`` tensor."""
     T, M, F, _ = own.shape
     N = traj.shape[1]
     other = torch.arange(N, device=own.device)[None] != n_idx[:, None]  # [T,N]
     ok = (agent_mask[b_idx] & other)[..., None] & (scores[b_idx] > min_score)  # [T,N,M]
     ok = ok.reshape(T, 1, N * M)
-    # [F,B,1,N*M] keys and [F,T,M,1] queries, x and y apart: one slice per step
+    # [F,B,1,N*M] keys and [F,T,M,1] queries: one slice per step
     kx, ky = (rearrange(traj[..., c], "b n m f -> f b 1 (n m)").contiguous() for c in (0, 1))
     qx, qy = (rearrange(own[..., c], "t m f -> f t m 1").contiguous() for c in (0, 1))
     best = None
@@ -187,11 +189,57 @@ def nearest_group_proposals(own: Tensor, traj: Tensor, scores: Tensor, agent_mas
         d = (qx[f] - kx[f][b_idx]).square_().add_((qy[f] - ky[f][b_idx]).square_())
         best = d if best is None else torch.minimum(best, d, out=best)  # [T,M,N*M]
     assert best is not None
-    close = torch.where(ok & (best < distance * distance), best, torch.inf)
-    d_k, slot = _pad(close, k, 2, torch.inf).topk(k, dim=2, largest=False)  # [T,M,G]
+    return torch.where(ok & (best < distance * distance), best, torch.inf)
+
+
+def group_candidates(d2: Tensor, candidates: int) -> tuple[Tensor, Tensor]:
+    """Each target's ``P`` candidate neighbour proposals: those grouped with any of its modes,
+    nearest first (by the distance to the nearest of its modes).
+
+    ``d2 [T,M,N*M]`` from :func:`group_distances` -> ``index [T,P]`` into ``N*M`` (0 where
+    empty) and ``d2_c [T,M,P]``, the candidates' distances per mode (``inf`` where a mode does not
+    group it, and in every empty slot). Every grouped proposal of a target is a candidate unless
+    more than ``P`` are."""
+    d2 = _pad(d2, candidates, 2, torch.inf)  # top-P always exists
+    lb, index = d2.amin(1).topk(candidates, dim=1, largest=False)  # [T,P]
+    ok = torch.isfinite(lb)
+    index = torch.where(ok, index, 0)
+    d2_c = torch.gather(d2, 2, index[:, None].expand(-1, d2.shape[1], -1))
+    return index, torch.where(ok[:, None], d2_c, torch.inf)
+
+
+def select_group(d2_c: Tensor, k: int) -> Tensor:
+    """``d2_c [T,M,P]`` -> ``[T,M,P]`` bool: each mode's ``k`` nearest grouped candidates."""
+    d2_k, slot = _pad(d2_c, k, 2, torch.inf).topk(k, dim=2, largest=False)  # [T,M,G]
+    chosen = torch.zeros(*d2_c.shape[:2], d2_c.shape[2] + k, dtype=torch.bool,
+                         device=d2_c.device).scatter(2, slot, torch.isfinite(d2_k))
+    return chosen[..., :d2_c.shape[2]]
+
+
+def nearest_group_proposals(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tensor,
+                            b_idx: Tensor, n_idx: Tensor, distance: float, min_score: float,
+                            k: int, candidates: int | None = None
+                            ) -> tuple[Tensor, Tensor, Tensor]:
+    """Each proposal's ``k`` nearest grouped neighbour proposals (Algorithm 2), as slots.
+
+    Args: as :func:`group_distances`; ``candidates``: the per-target cap ``P`` of
+    :func:`group_candidates` (``None``: no cap, ``N*M``).
+
+    Returns ``agent [T,M,G]``, ``mode [T,M,G]`` (0 in an empty slot) and ``valid [T,M,G]``:
+    neighbour proposal ``(agent, mode)`` is grouped with the query iff it is another valid agent,
+    its score is above ``min_score`` and ``min_f ||own_f - traj_f||**2 < distance**2``. (The model
+    attends over the candidates with the :func:`select_group` mask instead; this form is for
+    statistics and tests.)
+    """
+    M, N = own.shape[1], traj.shape[1]
+    d2 = group_distances(own, traj, scores, agent_mask, b_idx, n_idx, distance, min_score)
+    index, d2_c = group_candidates(d2, N * M if candidates is None else candidates)
+    key = torch.where(select_group(d2_c, k), d2_c, torch.inf)
+    d_k, slot = _pad(key, k, 2, torch.inf).topk(k, dim=2, largest=False)  # [T,M,G]
     valid = torch.isfinite(d_k)
-    slot = torch.where(valid, slot, 0)
-    return slot // M, slot % M, valid
+    flat = torch.gather(_pad(index[:, None].expand(-1, M, -1), k, 2, 0), 2, slot)
+    flat = torch.where(valid, flat, 0)
+    return flat // M, flat % M, valid
 
 
 def dense_attention(q: Tensor, parts: Sequence[tuple[nn.Linear, nn.Linear, Tensor]],
@@ -223,7 +271,10 @@ def dense_attention(q: Tensor, parts: Sequence[tuple[nn.Linear, nn.Linear, Tenso
     logits = logits * C ** -0.5  # [T,P,M,H]
     m = rearrange(mask, "t m p -> t p m")[..., None]
     logits = torch.where(m, logits, torch.finfo(logits.dtype).min)
-    ex = torch.where(m, (logits - logits.amax(1, keepdim=True)).exp(), 0.0)
+    # exp below -87 underflows float32 and takes a slow path on CPU (10x): clamp the shifted
+    # logits first; a slot 80 below the row's best weighs < 2e-35 either way
+    shifted = (logits - logits.amax(1, keepdim=True)).clamp_min(EXP_FLOOR)
+    ex = torch.where(m, shifted.exp(), 0.0)
     alpha = ex / ex.sum(1, keepdim=True).clamp_min(torch.finfo(ex.dtype).tiny)  # [T,P,M,H]
     out = None
     for _, lin_v, u in parts:

@@ -3,10 +3,17 @@
     trnet export --head DIR --out FILE [--preset av1|nuscenes] [--tube-k K] [--group-k G]
 
 The exported graph is :class:`DeployableHead`: the head in the dense mode (:mod:`trnet.dense`)
-with plain tensors in and out, every agent slot refined and the non-targets passed through by
-``target_mask``, so that no shape depends on the data. Batch ``B``, agents ``N`` and map points
-``L`` are dynamic; ``M``, ``F``, ``D`` and the caps are fixed by the head. ``docs/deploy.md``
-describes the inputs and outputs.
+with plain tensors in and out, so that no shape depends on the data. Two ways to name the
+targets (``targets=``):
+
+* ``"index"`` (the default): ``target_index [B,T]`` and ``target_valid [B,T]``; only those ``T``
+  agents are refined and the outputs are theirs, ``[B,T,...]``. The cost follows ``T``, so one
+  target costs what it costs in eager mode.
+* ``"mask"``: ``target_mask [B,N]``; every agent slot is refined and the non-targets are passed
+  through, outputs ``[B,N,...]``.
+
+Batch ``B``, agents ``N``, targets ``T`` and map points ``L`` are dynamic; ``M``, ``F``, ``D`` and
+the caps are fixed by the head. ``docs/deploy.md`` describes the inputs and outputs.
 """
 
 from __future__ import annotations
@@ -22,23 +29,36 @@ from trnet.model import TRNet, rotation, to_scene
 from trnet.types import Proposals, SceneContext
 
 INPUT_NAMES = ("trajectories", "scores", "features", "origins", "headings", "agent_mask",
-               "target_mask", "points", "point_types", "point_mask")
+               "target_mask", "points", "point_types", "point_mask")  # targets="mask"
+INDEX_INPUT_NAMES = ("trajectories", "scores", "features", "origins", "headings", "agent_mask",
+                     "target_index", "target_valid", "points", "point_types",
+                     "point_mask")  # targets="index"
+TARGET_MODES = ("index", "mask")
 OUTPUT_NAMES = ("refined_trajectories", "scales", "logits", "refined_scores")
 # Dense-mode caps per dataset, from the tube and group sizes measured on real data (deploy.md).
 PRESETS: dict[str, dict[str, int]] = {
-    "av1": {"tube_k": 64, "group_k": 48, "tube_candidates": 128},
-    "nuscenes": {"tube_k": 64, "group_k": 64, "tube_candidates": 1024},
+    "av1": {"tube_k": 64, "group_k": 48, "tube_candidates": 128, "group_candidates": 96},
+    "nuscenes": {"tube_k": 64, "group_k": 64, "tube_candidates": 1024, "group_candidates": 128},
 }
 
 
 class DeployableHead(nn.Module):
-    """A TRNet head as one static-shape function of plain tensors (see :data:`INPUT_NAMES`).
+    """A TRNet head as one static-shape function of plain tensors.
 
-    ``forward(trajectories [B,N,M,F,2], scores [B,N,M], features [B,N,M,D], origins [B,N,2],
-    headings [B,N], agent_mask [B,N], target_mask [B,N], points [B,L,2], point_types [B,L],
-    point_mask [B,L])`` -> ``(refined_trajectories [B,N,M,F,2], scales [B,N,M,F,2], logits
-    [B,N,M], refined_scores [B,N,M])``: the last stage's :class:`~trnet.types.Refined` fields.
+    ``targets="index"`` (:data:`INDEX_INPUT_NAMES`): ``forward(trajectories [B,N,M,F,2], scores
+    [B,N,M], features [B,N,M,D], origins [B,N,2], headings [B,N], agent_mask [B,N], target_index
+    [B,T] int64, target_valid [B,T], points [B,L,2], point_types [B,L], point_mask [B,L])`` ->
+    ``(refined_trajectories [B,T,M,F,2], scales [B,T,M,F,2], logits [B,T,M], refined_scores
+    [B,T,M])``, the targets' rows of the last stage's :class:`~trnet.types.Refined`. A row whose
+    ``target_valid`` is false, or whose agent is padding, holds zeros, scales 1, logits 0 and
+    scores ``1/M``. A target listed twice gets the same result in both rows (only its first row
+    is written back for the next cascade stage).
+
+    :class:`MaskDeployableHead` takes ``target_mask [B,N]`` instead (``targets="mask"``).
     """
+
+    targets = "index"
+    input_names = INDEX_INPUT_NAMES
 
     def __init__(self, head: TRNet, **caps: Any) -> None:
         super().__init__()
@@ -51,23 +71,78 @@ class DeployableHead(nn.Module):
     def config(self):  # type: ignore[no-untyped-def]
         return self.head.config
 
+    @staticmethod
+    def _zero_padding(trajectories: Tensor, scores: Tensor, features: Tensor, origins: Tensor,
+                      headings: Tensor, am: Tensor) -> tuple[Tensor, ...]:
+        M = trajectories.shape[2]
+        return (torch.where(am[..., None, None, None], trajectories, 0.0),
+                torch.where(am[..., None], scores, 1.0 / M),
+                torch.where(am[..., None, None], features, 0.0),
+                torch.where(am[..., None], origins, 0.0), torch.where(am, headings, 0.0))
+
     def forward(self, trajectories: Tensor, scores: Tensor, features: Tensor, origins: Tensor,
-                headings: Tensor, agent_mask: Tensor, target_mask: Tensor, points: Tensor,
-                point_types: Tensor, point_mask: Tensor) -> tuple[Tensor, ...]:
+                headings: Tensor, agent_mask: Tensor, target_index: Tensor, target_valid: Tensor,
+                points: Tensor, point_types: Tensor, point_mask: Tensor) -> tuple[Tensor, ...]:
+        B, N, M, F, _ = trajectories.shape
+        T = target_index.shape[1]
+        am = agent_mask
+        traj, scores, feats, origins, headings = self._zero_padding(
+            trajectories, scores, features, origins, headings, am)
+        scene = SceneContext(points, point_types, point_mask)
+        idx = target_index.long().clamp(0, N - 1)
+        valid = target_valid & (target_index >= 0) & (target_index < N) & am.gather(1, idx)
+        # each target's first valid row writes it back between stages (a copy would race)
+        earlier = torch.ones(T, T, dtype=torch.bool, device=idx.device).tril(-1)
+        dup = ((idx[:, :, None] == idx[:, None, :]) & valid[:, None, :] & earlier).any(-1)
+        # rows that write nothing write into a spare agent slot N, dropped afterwards
+        write = torch.where(valid & ~dup, idx, N)
+        b_idx = torch.arange(B, device=idx.device)[:, None].expand(B, T).reshape(-1)
+        n_idx = idx.reshape(-1)
+        o, rot = origins[b_idx, n_idx], rotation(headings[b_idx, n_idx])  # [B*T]
+        w_idx = write.reshape(-1)
+        for k, stage in enumerate(self.head.stages):
+            loc, scale, logits_t = stage(traj, scores, feats, headings, am, b_idx, n_idx, o, rot,
+                                         scene, attention="dense")
+            refined = to_scene(loc, o, rot)  # [B*T,M,F,2]
+            refined_scores = logits_t.softmax(-1)
+            if k + 1 < len(self.head.stages):  # the next stage pools around this output
+                traj = torch.index_put(_pad_agents(traj), (b_idx, w_idx), refined)[:, :N]
+                scores = torch.index_put(_pad_agents(scores), (b_idx, w_idx),
+                                         refined_scores)[:, :N]
+        # back to [B,T,...] through the agent slots (a reshape of the B*T rows would make
+        # torch.export guard on T != 1); a repeated target reads its first row's result
+        outs = []
+        for x, fill in ((refined, 0.0), (scale, 1.0), (logits_t, 0.0), (refined_scores, 1.0 / M)):
+            full = torch.index_put(x.new_zeros(B, N + 1, *x.shape[1:]), (b_idx, w_idx), x)
+            rows = torch.gather(full, 1, idx.reshape(B, T, *[1] * (x.dim() - 1))
+                                .expand(B, T, *x.shape[1:]))
+            outs.append(torch.where(valid.reshape(B, T, *[1] * (x.dim() - 1)), rows, fill))
+        return tuple(outs)
+
+
+class MaskDeployableHead(DeployableHead):
+    """:class:`DeployableHead` with ``target_mask [B,N]`` in place of ``target_index`` /
+    ``target_valid`` (:data:`INPUT_NAMES`): every agent slot is refined, the outputs are
+    ``[B,N,...]`` and the non-targets pass through (their inputs; scale 1, ``log(scores)``)."""
+
+    targets = "mask"
+    input_names = INPUT_NAMES
+
+    def forward(self, trajectories: Tensor, scores: Tensor, features: Tensor,  # type: ignore[override]
+                origins: Tensor, headings: Tensor, agent_mask: Tensor, target_mask: Tensor,
+                points: Tensor, point_types: Tensor, point_mask: Tensor
+                ) -> tuple[Tensor, ...]:
         B, N, M, F, _ = trajectories.shape
         am = agent_mask
         target = target_mask & am
-        traj = torch.where(am[..., None, None, None], trajectories, 0.0)
-        scores = torch.where(am[..., None], scores, 1.0 / M)
-        feats = torch.where(am[..., None, None], features, 0.0)
-        origins = torch.where(am[..., None], origins, 0.0)
-        headings = torch.where(am, headings, 0.0)
+        traj, scores, feats, origins, headings = self._zero_padding(
+            trajectories, scores, features, origins, headings, am)
         scene = SceneContext(points, point_types, point_mask)
         b_idx = torch.arange(B, device=traj.device)[:, None].expand(B, N).reshape(-1)
         n_idx = torch.arange(N, device=traj.device)[None].expand(B, N).reshape(-1)
         o, rot = origins.reshape(-1, 2), rotation(headings.reshape(-1))  # every slot, [B*N]
         sel = target[..., None, None, None]
-        for k, stage in enumerate(self.head.stages):
+        for stage in self.head.stages:
             loc, scale, logits_t = stage(traj, scores, feats, headings, am, b_idx, n_idx, o, rot,
                                          scene, attention="dense")
             refined = to_scene(loc, o, rot).reshape(B, N, M, F, 2)
@@ -79,41 +154,103 @@ class DeployableHead(nn.Module):
         return traj, out_scale, logits, scores
 
 
-def graph_inputs(p: Proposals, scene: SceneContext | None = None) -> tuple[Tensor, ...]:
-    """The graph's inputs, in :data:`INPUT_NAMES` order, from TRNet's own types (float32
-    positions, int64 point types, bool masks)."""
+def deployable(head: TRNet, targets: str = "index", **caps: Any) -> DeployableHead:
+    """:class:`DeployableHead` (``targets="index"``) or :class:`MaskDeployableHead`
+    (``"mask"``) of ``head``, with the dense-mode ``caps``."""
+    if targets not in TARGET_MODES:
+        raise ValueError(f"deployable(targets): expected one of {TARGET_MODES}, got "
+                         f"{targets!r}")
+    return (DeployableHead if targets == "index" else MaskDeployableHead)(head, **caps)
+
+
+def _pad_agents(x: Tensor) -> Tensor:
+    """``[B,N,...]`` -> ``[B,N+1,...]`` with a zero agent slot appended."""
+    return torch.cat([x, torch.zeros_like(x[:, :1])], 1)
+
+
+def target_indices(target_mask: Tensor, agent_mask: Tensor | None = None
+                   ) -> tuple[Tensor, Tensor]:
+    """``target_mask [B,N]`` (and'ed with ``agent_mask``) -> ``target_index [B,T]`` (int64) and
+    ``target_valid [B,T]``, ``T`` the most targets of any scene (at least 1), each scene's
+    targets first in agent order."""
+    tm = target_mask.bool() if agent_mask is None else target_mask.bool() & agent_mask.bool()
+    B, N = tm.shape
+    T = max(1, int(tm.sum(1).max())) if B else 1
+    order = torch.argsort((~tm).to(torch.int8), dim=1, stable=True)[:, :T]  # targets first
+    valid = torch.gather(tm, 1, order)
+    return torch.where(valid, order, 0).long(), valid
+
+
+def graph_inputs(p: Proposals, scene: SceneContext | None = None, targets: str = "index"
+                 ) -> tuple[Tensor, ...]:
+    """The graph's inputs, in :data:`INDEX_INPUT_NAMES` (or, ``targets="mask"``,
+    :data:`INPUT_NAMES`) order, from TRNet's own types (float32 positions, int64 point types and
+    indices, bool masks); the index form lists ``p.target_mask`` 's targets
+    (:func:`target_indices`)."""
     assert p.agent_mask is not None and p.target_mask is not None
+    if targets not in TARGET_MODES:
+        raise ValueError(f"graph_inputs(targets): expected one of {TARGET_MODES}, got "
+                         f"{targets!r}")
     if scene is None:
         scene = SceneContext.empty(p.batch_size, p.trajectories.device)
     f = torch.float32
-    return (p.trajectories.to(f), p.scores.to(f), p.features.to(f), p.origins.to(f),
-            p.headings.to(f), p.agent_mask.bool(), p.target_mask.bool(), scene.points.to(f),
-            scene.point_types.long(), scene.point_mask.bool())
+    head = (p.trajectories.to(f), p.scores.to(f), p.features.to(f), p.origins.to(f),
+            p.headings.to(f), p.agent_mask.bool())
+    tail = (scene.points.to(f), scene.point_types.long(), scene.point_mask.bool())
+    if targets == "mask":
+        return (*head, p.target_mask.bool(), *tail)
+    return (*head, *target_indices(p.target_mask, p.agent_mask), *tail)
 
 
 def example_inputs(head: TRNet | DeployableHead, B: int = 2, N: int = 5, L: int = 64,
-                   seed: int = 0) -> tuple[Tensor, ...]:
-    """Random inputs of the head's sizes (for tracing; none of the sizes may be 0 or 1)."""
+                   seed: int = 0, targets: str | None = None, T: int | None = None
+                   ) -> tuple[Tensor, ...]:
+    """Random inputs of the head's sizes (for tracing; none of the sizes may be 0 or 1), for
+    ``targets`` (default: the module's, or ``"index"``); the index form lists ``T`` targets
+    (default ``N - 2``, at least 2: a size distinct from ``N``)."""
     from trnet.bench import av_like_proposals, random_scene
 
+    if targets is None:
+        targets = head.targets if isinstance(head, DeployableHead) else "index"
     cfg = head.config
     p = av_like_proposals(B, N, cfg.num_modes, cfg.horizon, cfg.feature_dim, seed=seed,
                           extent=40.0)
     s = random_scene(B, L, seed=seed + 1, extent=60.0)
     s = SceneContext(s.points, s.point_types % cfg.num_point_types, s.point_mask)
+    if targets == "index":
+        T = max(2, N - 2) if T is None else T
+        g = torch.Generator().manual_seed(seed + 2)
+        index = torch.stack([torch.randperm(N, generator=g)[:T] for _ in range(B)]) \
+            if T <= N else torch.randint(0, N, (B, T), generator=g)
+        x = graph_inputs(p, s, targets="mask")
+        return tuple(t.clone() for t in (*x[:6], index, torch.ones(B, T, dtype=torch.bool),
+                                         *x[7:]))
     # distinct tensors: torch.export would merge aliased inputs (target_mask is agent_mask)
-    return tuple(t.clone() for t in graph_inputs(p, s))
+    return tuple(t.clone() for t in graph_inputs(p, s, targets="mask"))
 
 
-def dynamic_shapes() -> dict[str, dict[int, Any]]:
+def dynamic_shapes(targets: str = "index") -> dict[str, dict[int, Any]]:
     batch = torch.export.Dim("batch", min=1, max=4096)
     agents = torch.export.Dim("agents", min=1, max=4096)
     points = torch.export.Dim("points", min=1, max=1_000_000)
     per_agent = {0: batch, 1: agents}
-    return {"trajectories": per_agent, "scores": per_agent, "features": per_agent,
-            "origins": per_agent, "headings": per_agent, "agent_mask": per_agent,
-            "target_mask": per_agent, "points": {0: batch, 1: points},
-            "point_types": {0: batch, 1: points}, "point_mask": {0: batch, 1: points}}
+    shapes = {"trajectories": per_agent, "scores": per_agent, "features": per_agent,
+              "origins": per_agent, "headings": per_agent, "agent_mask": per_agent,
+              "points": {0: batch, 1: points}, "point_types": {0: batch, 1: points},
+              "point_mask": {0: batch, 1: points}}
+    if targets == "mask":
+        shapes["target_mask"] = per_agent
+    else:
+        per_target = {0: batch, 1: torch.export.Dim("targets", min=1, max=4096)}
+        shapes["target_index"] = per_target
+        shapes["target_valid"] = per_target
+    return shapes
+
+
+def _positional(module: DeployableHead) -> tuple[dict[int, Any], ...]:
+    """:func:`dynamic_shapes` in the order of ``forward(*inputs)``."""
+    shapes = dynamic_shapes(module.targets)
+    return tuple(shapes[name] for name in module.input_names)
 
 
 def export_program(module: DeployableHead, path: str | Path) -> Path:
@@ -122,7 +259,7 @@ def export_program(module: DeployableHead, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
         program = torch.export.export(module, example_inputs(module),
-                                      dynamic_shapes=dynamic_shapes())
+                                      dynamic_shapes=_positional(module))
     torch.export.save(program, str(path))
     return path
 
@@ -133,22 +270,24 @@ def export_onnx(module: DeployableHead, path: str | Path) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     with torch.no_grad():
         onnx_program = torch.onnx.export(
-            module, example_inputs(module), dynamo=True, input_names=list(INPUT_NAMES),
-            output_names=list(OUTPUT_NAMES), dynamic_shapes=dynamic_shapes(), verbose=False)
+            module, example_inputs(module), dynamo=True, input_names=list(module.input_names),
+            output_names=list(OUTPUT_NAMES), dynamic_shapes=_positional(module), verbose=False)
     assert onnx_program is not None
     onnx_program.save(str(path))
     return path
 
 
 def export(head: TRNet | str | Path, out: str | Path, onnx: bool = True,
-           preset: str | None = None, **caps: Any) -> dict[str, Path]:
+           preset: str | None = None, targets: str = "index", **caps: Any) -> dict[str, Path]:
     """Write ``out`` as a ``.pt2`` program and (with ``onnx``) the ONNX file beside it.
 
     Args:
         head: a :class:`~trnet.TRNet` or a folder written by ``save_pretrained``.
         out: ``FILE.pt2`` (or any name; ``.pt2`` and ``.onnx`` are put on it).
         preset: dense-mode caps of :data:`PRESETS` (``"av1"``, ``"nuscenes"``); default the
-            head's own ``tube_k``, ``group_k``, ``tube_candidates``.
+            head's own ``tube_k``, ``group_k``, ``tube_candidates``, ``group_candidates``.
+        targets: ``"index"`` (:class:`DeployableHead`, the default) or ``"mask"``
+            (:class:`MaskDeployableHead`).
         caps: overrides of those (``tube_k=...``).
 
     Returns ``{"program": path, "onnx": path}``.
@@ -159,7 +298,7 @@ def export(head: TRNet | str | Path, out: str | Path, onnx: bool = True,
         raise ValueError(f"export(preset): expected one of {sorted(PRESETS)}, got {preset!r}")
     caps = {**(PRESETS[preset] if preset else {}),
             **{k: v for k, v in caps.items() if v is not None}}
-    module = DeployableHead(head, **caps)
+    module = deployable(head, targets, **caps)
     out = Path(out)
     stem = out.with_suffix("") if out.suffix in (".pt2", ".onnx") else out
     paths = {"program": export_program(module, stem.with_name(stem.name + ".pt2"))}
@@ -169,7 +308,8 @@ def export(head: TRNet | str | Path, out: str | Path, onnx: bool = True,
 
 
 def load_program(path: str | Path) -> nn.Module:
-    """A saved ``.pt2`` program as a callable module (:data:`INPUT_NAMES` order)."""
+    """A saved ``.pt2`` program as a callable module (inputs in :data:`INDEX_INPUT_NAMES` or
+    :data:`INPUT_NAMES` order, as exported)."""
     return torch.export.load(str(path)).module()
 
 
@@ -185,7 +325,15 @@ class OnnxHead:
         opts.intra_op_num_threads = threads
         opts.inter_op_num_threads = 1
         self.session = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
+        self.input_names = tuple(i.name for i in self.session.get_inputs())
 
     def __call__(self, *inputs: Tensor) -> tuple[Tensor, ...]:
-        feed = {name: x.detach().cpu().numpy() for name, x in zip(INPUT_NAMES, inputs)}
+        """The inputs positionally, in the file's order (:data:`INDEX_INPUT_NAMES` or
+        :data:`INPUT_NAMES`); unused ones may have been pruned from the file."""
+        if len(inputs) < len(self.input_names):
+            raise TypeError(f"OnnxHead: expected {len(self.input_names)} inputs, got "
+                            f"{len(inputs)}")
+        names = INDEX_INPUT_NAMES if len(inputs) == len(INDEX_INPUT_NAMES) else INPUT_NAMES
+        feed = {name: x.detach().cpu().numpy() for name, x in zip(names, inputs)
+                if name in self.input_names}
         return tuple(torch.from_numpy(y) for y in self.session.run(list(OUTPUT_NAMES), feed))

@@ -5,7 +5,8 @@ Scenes are synthetic but shaped like real ones (:func:`road_scene`): map points 
 roads, agents on the roads heading along them, modes that fan out. Sizes: AV1 (40 agents, 3,000
 points) with 1 target and with all 40, and a dense urban scene (200 agents, 20,000 points, all
 targets). Runners, one table: eager edge lists, eager dense, ``torch.compile`` of the dense head,
-the exported program (``.pt2``) and onnxruntime. Wall-clock percentiles are the headline; the
+the exported program (``.pt2``) and onnxruntime; the last three run the default exported graph
+(:class:`trnet.export.DeployableHead`: the targets by index, so one target costs one target). Wall-clock percentiles are the headline; the
 median CPU time of the thread is printed beside them, since on a loaded machine wall time also
 counts the time the thread waited for a core.
 """
@@ -126,7 +127,7 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
         rows: dict = {"sizes": sizes}
         reps = urban_repeat if N > 100 else repeat
         with torch.no_grad():
-            want = dense(p, s).trajectories
+            want = dense(p, s).trajectories[torch.arange(p.batch_size)[:, None], x[6]]
             runners = {"eager edges": lambda: edges(p, s), "eager dense": lambda: dense(p, s),
                        "torch.compile": compiled, "exported program": lambda: program(*x),
                        "onnxruntime": (lambda: onnx(*x)) if not isinstance(onnx, str) else onnx}

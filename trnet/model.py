@@ -179,13 +179,14 @@ class ProposalInteractionAttention(nn.Module):
 
     def forward_dense(self, x: Tensor, key_feat: Tensor, rel: Tensor | None,
                       mask: Tensor) -> Tensor:
-        """``x [Q,d]``; per query's ``G`` slots: ``key_feat [Q,G,d]``, ``rel [Q,G,2S+2]``,
-        ``mask [Q,G]``."""
+        """``x [T*M,d]``; each target's ``Q`` candidate neighbour proposals: ``key_feat
+        [T,Q,d]``, ``rel [T,Q,2S+2]`` (both shared by the target's ``M`` modes); ``mask
+        [T,M,Q]``, the candidates each mode attends to."""
         kv = key_feat
         if self.relative and rel is not None:
             kv = kv + self.rel_embed(rel)
-        kv = self.norm_kv(kv)[:, None]  # one query per row
-        return self.attn.forward_dense(x, [(self.lin_k, self.lin_v, kv)], mask[:, None])
+        kv = self.norm_kv(kv)  # [T,Q,d]
+        return self.attn.forward_dense(x, [(self.lin_k, self.lin_v, kv)], mask)
 
 
 # --------------------------------------------------------------------------------------------
@@ -346,32 +347,32 @@ class RefinementStage(nn.Module):
     def _pia_dense(self, xq: Tensor, own: Tensor, traj: Tensor, scores: Tensor, feats: Tensor,
                    headings: Tensor, am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor,
                    rot: Tensor) -> Tensor:
-        """The dense mode's PIA: each proposal's ``G`` nearest grouped neighbour proposals. An
-        empty slot points at proposal 0 of agent 0 of its scene (finite: padding is zeroed) and
-        is masked out."""
+        """The dense mode's PIA: each target's ``Q`` candidate neighbour proposals (keys and
+        values once per candidate, shared by its modes), and per mode a mask of its ``G``
+        nearest grouped ones. An empty candidate points at proposal 0 of agent 0 of its scene
+        (finite: padding is zeroed) and is masked out."""
         cfg = self.config
         B, N, M, F, _ = traj.shape
-        agent, mode, valid = dense.nearest_group_proposals(
-            own.detach(), traj.detach(), scores.detach(), am, b_idx, n_idx, cfg.group_distance,
-            cfg.group_min_score, cfg.group_k)  # [T,M,G]
-        agent_row = b_idx[:, None, None] * N + agent  # into [B*N]
-        row = (agent_row * M + mode).flatten()  # into [B*N*M]
+        d2 = dense.group_distances(own.detach(), traj.detach(), scores.detach(), am, b_idx,
+                                   n_idx, cfg.group_distance, cfg.group_min_score)
+        index, d2_c = dense.group_candidates(d2, cfg.num_group_candidates())  # [T,Q]
+        mask = dense.select_group(d2_c, cfg.group_k)  # [T,M,Q]
+        agent_row = b_idx[:, None] * N + index // M  # into [B*N]
+        row = (b_idx[:, None] * (N * M) + index).flatten()  # into [B*N*M]
         key_feat = self.key_proj(feats).reshape(B * N * M, -1).index_select(0, row)
-        key_feat = key_feat.reshape(*valid.shape, key_feat.shape[-1])  # [T,M,G,d]
+        key_feat = key_feat.reshape(*index.shape, key_feat.shape[-1])  # [T,Q,d]
         rel = None
         if cfg.relative_neighbours:
             S = cfg.neighbour_samples
             steps = torch.linspace(F - 1, 0, S, device=traj.device).round().long().flip(0)
             nb = traj[:, :, :, steps].reshape(B * N * M, S, 2).index_select(0, row)
-            nb_local = torch.einsum("tmgsi,tij->tmgsj", nb.reshape(*valid.shape, S, 2)
-                                    - o[:, None, None, None], rot) / max(cfg.group_distance, 1.0)
-            dh = headings.reshape(-1).index_select(0, agent_row.flatten()).reshape(valid.shape)
-            dh = dh - headings[b_idx, n_idx][:, None, None]
-            rel = torch.cat([rearrange(nb_local, "t m g s c -> t m g (s c)"), dh.cos()[..., None],
-                             dh.sin()[..., None]], -1)
-            rel = dense.flatten_slots(rel)
-        return self.pia.forward_dense(xq, dense.flatten_slots(key_feat), rel,
-                                      dense.flatten_slots(valid))
+            nb_local = torch.einsum("tqsi,tij->tqsj", nb.reshape(*index.shape, S, 2)
+                                    - o[:, None, None], rot) / max(cfg.group_distance, 1.0)
+            dh = headings.reshape(-1).index_select(0, agent_row.flatten()).reshape(index.shape)
+            dh = dh - headings[b_idx, n_idx][:, None]
+            rel = torch.cat([rearrange(nb_local, "t q s c -> t q (s c)"), dh.cos()[..., None],
+                             dh.sin()[..., None]], -1)  # [T,Q,2S+2]
+        return self.pia.forward_dense(xq, key_feat, rel, mask)
 
     def _pia(self, xq: Tensor, traj: Tensor, scores: Tensor, feats: Tensor, headings: Tensor,
              am: Tensor, b_idx: Tensor, n_idx: Tensor, o: Tensor, rot: Tensor) -> Tensor:
@@ -617,9 +618,9 @@ def target_bytes(cfg: TRNetConfig, num_agents: int, num_points: int) -> int:
     attention, counted from the shapes the code builds (float32)."""
     N, L, M, F, d = num_agents, num_points, cfg.num_modes, cfg.horizon, cfg.d_model
     if cfg.attention == "dense":
-        P, K, G = cfg.num_tube_candidates(), cfg.tube_k, cfg.group_k
+        P, K, Q = cfg.num_tube_candidates(), cfg.tube_k, cfg.num_group_candidates()
         tube = 40 * (L + P) + 32 * M * P + 20 * M * K * d
-        group = 20 * M * N * M + 40 * M * G * d
+        group = 24 * M * (N * M + Q) + 40 * Q * d
     else:
         cap = L if cfg.max_tube_points is None else min(L, cfg.max_tube_points)
         fill = EDGE_FILL if cfg.max_tube_points is None else 1.0

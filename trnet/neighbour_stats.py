@@ -1,12 +1,14 @@
 """How big tubes and groups are on real data, and how often the dense mode's caps truncate them.
 
-    python -m trnet.neighbour_stats --cache CACHE --head DIR [--all-agents] [--json OUT]
+    python -m trnet.neighbour_stats --cache CACHE --head DIR [--all-agents] [--limit N] [--json OUT]
 
 For every target (or every valid agent, ``--all-agents``: the deployment case where each agent is
 refined) and each of its modes, counts with the head's first-stage settings: the points in the
 tube (``tube``), the grouped neighbour proposals (``group``), and per target the candidate points
-of :func:`trnet.dense.tube_lower_bound` (``candidates``). :func:`summarise` gives quantiles and
-the share of rows above each cap.
+of :func:`trnet.dense.tube_lower_bound` (``candidates``) and the union of its modes' groups
+(``group_candidates``). :func:`summarise` gives quantiles and
+the share of rows above each cap. ``group_candidates`` counts per target the neighbour proposals
+grouped with any of its modes (the dense mode's ``group_candidates`` cap).
 """
 
 from __future__ import annotations
@@ -28,8 +30,8 @@ QUANTILES = (0.5, 0.9, 0.95, 0.99, 1.0)
 
 def neighbour_sizes(cfg: TRNetConfig, p: Proposals, scene: SceneContext,
                     all_agents: bool = False, stage: int = 0) -> dict[str, Tensor]:
-    """``{"tube": [R], "group": [R], "candidates": [T]}`` with ``R = T*M`` rows (float), for the
-    tube radius of cascade stage ``stage``; for ``stage > 0`` pass as ``p`` the proposals with
+    """``{"tube": [R], "group": [R], "candidates": [T], "group_candidates": [T]}`` with
+    ``R = T*M`` rows (float), for the tube radius of cascade stage ``stage``; for ``stage > 0`` pass as ``p`` the proposals with
     the previous stage's trajectories and scores (what that stage pools around)."""
     assert p.agent_mask is not None and p.target_mask is not None
     b, n = (p.agent_mask if all_agents else p.target_mask).nonzero(as_tuple=True)
@@ -41,10 +43,12 @@ def neighbour_sizes(cfg: TRNetConfig, p: Proposals, scene: SceneContext,
     centre = p.origins[b, n][:, None]
     lb = tube_lower_bound(own - centre[:, None], pts - centre)
     candidates = (pm & (lb < radius)).sum(-1)
-    group = group_mask_targets(traj, p.scores, b, n, cfg.group_distance, cfg.group_min_score,
-                               p.agent_mask).flatten(2).sum(-1)  # [T,M]
+    grouped = group_mask_targets(traj, p.scores, b, n, cfg.group_distance, cfg.group_min_score,
+                                 p.agent_mask).flatten(2)  # [T,M,N*M]
+    group = grouped.sum(-1)  # [T,M]
+    group_candidates = grouped.any(1).sum(-1)  # [T]: grouped with any of the target's modes
     return {"tube": tube.flatten().float(), "group": group.flatten().float(),
-            "candidates": candidates.float()}
+            "candidates": candidates.float(), "group_candidates": group_candidates.float()}
 
 
 def selection_differs(cfg: TRNetConfig, p: Proposals, scene: SceneContext, k: int,
@@ -100,6 +104,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     ap.add_argument("--cache", required=True)
     ap.add_argument("--head", required=True, help="its tube radius and group settings")
     ap.add_argument("--all-agents", action="store_true")
+    ap.add_argument("--limit", type=int, default=None, help="the first N scenes of the cache")
     ap.add_argument("--caps", default="16,32,48,64,96,128",
                     help="tube and group caps to report")
     ap.add_argument("--candidate-caps", default="128,192,256,384,512")
@@ -108,10 +113,14 @@ def main(argv: Sequence[str] | None = None) -> dict:
     cfg = TRNet.from_pretrained(args.head).config
     cache = ProposalCache(args.cache)
     caps = [int(c) for c in args.caps.split(",")]
-    sizes = collect(cfg, ((b.proposals, b.scene) for b in cache.batches(16)), args.all_agents)
+    n = len(cache) if args.limit is None else min(args.limit, len(cache))
+    sizes = collect(cfg, ((b.proposals, b.scene) for b in cache.batches(16, range(n))),
+                    args.all_agents)
     res = summarise(sizes, {"tube": caps, "group": caps,
-                            "candidates": [int(c) for c in args.candidate_caps.split(",")]})
-    res["scenes"] = len(cache)
+                            "candidates": [int(c) for c in args.candidate_caps.split(",")],
+                            "group_candidates": [int(c) for c in args.candidate_caps.split(",")]
+                            + caps})
+    res["scenes"] = n
     text = json.dumps(res, indent=1)
     print(text)
     if args.json:
