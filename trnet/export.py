@@ -83,7 +83,7 @@ class DeployableHead(nn.Module):
     def forward(self, trajectories: Tensor, scores: Tensor, features: Tensor, origins: Tensor,
                 headings: Tensor, agent_mask: Tensor, target_index: Tensor, target_valid: Tensor,
                 points: Tensor, point_types: Tensor, point_mask: Tensor) -> tuple[Tensor, ...]:
-        B, N, M, F, _ = trajectories.shape
+        B, N, M = trajectories.shape[:3]
         T = target_index.shape[1]
         am = agent_mask
         traj, scores, feats, origins, headings = self._zero_padding(

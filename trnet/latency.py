@@ -6,7 +6,8 @@ roads, agents on the roads heading along them, modes that fan out. Sizes: AV1 (4
 points) with 1 target and with all 40, and a dense urban scene (200 agents, 20,000 points, all
 targets). Runners, one table: eager edge lists, eager dense, ``torch.compile`` of the dense head,
 the exported program (``.pt2``) and onnxruntime; the last three run the default exported graph
-(:class:`trnet.export.DeployableHead`: the targets by index, so one target costs one target). Wall-clock percentiles are the headline; the
+(:class:`trnet.export.DeployableHead`: the targets by index, so one target costs one target).
+Wall-clock percentiles are the headline; the
 median CPU time of the thread is printed beside them, since on a loaded machine wall time also
 counts the time the thread waited for a core.
 """
