@@ -222,12 +222,32 @@ def test_chunk_size_shrinks_with_the_scene_and_grows_with_the_budget():
 
 def test_config_fields_validate_and_old_configs_load_as_edges(tmp_path):
     for field, value in (("attention", "sparse"), ("tube_k", 0), ("group_k", 1.5),
-                         ("tube_candidates", 3), ("memory_budget_mb", 0)):
+                         ("tube_candidates", 3), ("group_candidates", 47), ("group_candidates", True),
+                         ("memory_budget_mb", 0)):
         with pytest.raises(ValueError, match=f"TRNetConfig.{field}.*expected.*got"):
             TRNetConfig(16, 3, 8, **{field: value})
     d = TRNetConfig(16, 3, 8, attention="dense").to_dict()
-    for key in ("attention", "tube_k", "group_k", "tube_candidates", "memory_budget_mb"):
+    for key in ("attention", "tube_k", "group_k", "tube_candidates", "group_candidates",
+                "memory_budget_mb"):
         d.pop(key)
     (tmp_path / "c.json").write_text(json.dumps(d))
     old = TRNetConfig.load(tmp_path / "c.json")
     assert old.attention == "edges" and old.num_tube_candidates() == 2 * old.tube_k
+    assert old.num_group_candidates() == 2 * old.group_k
+
+
+@settings(max_examples=10, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_neighbour_sizes_count_groups_and_their_union_per_target(seed):
+    from trnet.neighbour_stats import neighbour_sizes
+
+    p, s = random_inputs(B=2, N=4, M=3, F=6, L=40, seed=seed, spread=4.0)
+    cfg = TRNetConfig(feature_dim=p.feature_dim, num_modes=3, horizon=6, group_distance=6.0,
+                      group_min_score=0.2)
+    sizes = neighbour_sizes(cfg, p, s, all_agents=True)
+    ref = group_mask_reference(p.trajectories, p.scores, 6.0, 0.2, p.agent_mask)  # [B,N,M,N,M]
+    b, n = p.agent_mask.nonzero(as_tuple=True)
+    rows = ref[b, n]  # [T,M,N,M]
+    assert torch.equal(sizes["group"], rows.flatten(2).sum(-1).flatten().float())
+    assert torch.equal(sizes["group_candidates"], rows.any(1).flatten(1).sum(-1).float())
+    assert bool((sizes["group_candidates"] >= rows.flatten(2).sum(-1).amax(1)).all())
