@@ -7,7 +7,8 @@ Every tensor here has a shape fixed by the ``T`` targets, ``M`` modes, ``F`` ste
 functions exports (``torch.export``, ONNX) with dynamic batch, agents and map points.
 
 Memory: no ``[T,M,F,L]`` tensor is ever built. Distances are running minima over the small static
-axes (window centres, waypoints), so the largest temporaries are ``[T,L]``, ``[T,M,P]`` and ``[T,M,N*M]``.
+axes (window centres, waypoints), in eager mode in blocks of at most :data:`BLOCK_ELEMENTS`
+entries, so the largest temporaries are ``[T,L]``, ``[T,M,P]``, ``[T,M,N*M]`` and those blocks.
 
 * :func:`nearest_tube_points`: each proposal's ``K`` nearest map points inside its tube (by the
   distance to the proposal's nearest waypoint, as ``max_tube_points`` ranks them). A cheap lower
@@ -34,6 +35,7 @@ from torch import Tensor, nn
 
 WINDOWS = 6  # window disks per mode in the lower bound (each of about F/6 waypoints)
 MARGIN = 1e-4  # metres added to the radius in the lower-bound test (float rounding)
+BLOCK_ELEMENTS = 1 << 18  # eager running minima take blocks of up to this many entries (1 MB)
 EXP_FLOOR = -80.0  # shifted attention logits are clamped here before exp (see dense_attention)
 
 
@@ -66,15 +68,28 @@ def tube_lower_bound(traj: Tensor, points: Tensor) -> Tensor:
     return min_sq_dist(points, centres).sqrt() - radius[:, None]
 
 
+def _block(rows: int, n: int) -> int:
+    """How many of ``n`` steps of a running minimum to take at once over ``rows`` entries: all
+    that fit :data:`BLOCK_ELEMENTS` in eager mode (fewer, larger kernels), one under
+    ``torch.compile`` / ``torch.export`` (the compiler fuses the loop; a size computed from
+    dynamic shapes would specialise the graph)."""
+    if torch.compiler.is_compiling() or torch.compiler.is_exporting() or any(
+            isinstance(x, torch.SymInt) for x in (rows, n)):
+        return 1
+    return max(1, min(n, BLOCK_ELEMENTS // max(rows, 1)))
+
+
 def min_sq_dist(points: Tensor, centres: Tensor) -> Tensor:
     """``points [T,L,2]``, ``centres [T,C,2]`` -> ``[T,L]``: the squared distance to the nearest
-    centre, as a running minimum over the ``C`` centres (x and y apart, in place: no
-    ``[T,L,C]`` tensor)."""
-    px, py = points[..., 0].contiguous(), points[..., 1].contiguous()
-    cx, cy = centres[..., 0].contiguous(), centres[..., 1].contiguous()
+    centre, as a running minimum over blocks of centres (x and y apart; no ``[T,L,C]`` tensor
+    beyond :data:`BLOCK_ELEMENTS`)."""
+    px, py = points[..., 0].contiguous(), points[..., 1].contiguous()  # [T,L]
+    cx, cy = (rearrange(centres[..., c], "t c -> c t 1").contiguous() for c in (0, 1))
+    C = centres.shape[1]
+    step = _block(points.shape[0] * points.shape[1], C)
     best = None
-    for j in range(centres.shape[1]):
-        d = (px - cx[:, j, None]).square_().add_((py - cy[:, j, None]).square_())
+    for j in range(0, C, step):
+        d = (px - cx[j:j + step]).square_().add_((py - cy[j:j + step]).square_()).amin(0)
         best = d if best is None else torch.minimum(best, d, out=best)
     assert best is not None
     return best
@@ -83,18 +98,22 @@ def min_sq_dist(points: Tensor, centres: Tensor) -> Tensor:
 def nearest_waypoint(traj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
     """``traj [T,M,F,2]``, ``points [T,M,P,2]`` -> squared distance ``[T,M,P]`` from each point
     to its nearest waypoint of that mode, and that waypoint's index ``[T,M,P]`` (the first, on a
-    tie). A running minimum over ``F``: no ``[T,M,P,F]`` tensor."""
-    px, py = points[..., 0].contiguous(), points[..., 1].contiguous()
-    tx, ty = traj[..., 0].contiguous(), traj[..., 1].contiguous()  # [T,M,F]
+    tie). A running minimum over blocks of ``F`` (no ``[T,M,P,F]`` tensor beyond
+    :data:`BLOCK_ELEMENTS`)."""
+    px, py = points[..., 0].contiguous(), points[..., 1].contiguous()  # [T,M,P]
+    tx, ty = (rearrange(traj[..., c], "t m f -> f t m 1").contiguous() for c in (0, 1))
+    F = traj.shape[2]
+    step = _block(points.shape[0] * points.shape[1] * points.shape[2], F)
     best = arg = None
-    for f in range(traj.shape[2]):
-        d = (px - tx[:, :, f, None]).square_().add_((py - ty[:, :, f, None]).square_())
-        if best is None:
-            best, arg = d, torch.zeros_like(d, dtype=torch.long)
+    for f in range(0, F, step):
+        d = (px - tx[f:f + step]).square_().add_((py - ty[f:f + step]).square_())
+        d, a = d.min(0)  # the first minimum within the block
+        if best is None or arg is None:
+            best, arg = d, a
         else:
-            closer = d < best
+            closer = d < best  # strict: an earlier block keeps a tie
             best = torch.where(closer, d, best)
-            arg = torch.where(closer, f, arg)
+            arg = torch.where(closer, a + f, arg)
     assert best is not None and arg is not None
     return best, arg
 
@@ -181,12 +200,15 @@ def group_distances(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tenso
     other = torch.arange(N, device=own.device)[None] != n_idx[:, None]  # [T,N]
     ok = (agent_mask[b_idx] & other)[..., None] & (scores[b_idx] > min_score)  # [T,N,M]
     ok = ok.reshape(T, 1, N * M)
-    # [F,B,1,N*M] keys and [F,T,M,1] queries: one slice per step
-    kx, ky = (rearrange(traj[..., c], "b n m f -> f b 1 (n m)").contiguous() for c in (0, 1))
+    # [F,T,1,N*M] keys and [F,T,M,1] queries, in blocks of steps
+    kx, ky = (rearrange(traj[..., c], "b n m f -> f b 1 (n m)")[:, b_idx].contiguous()
+              for c in (0, 1))
     qx, qy = (rearrange(own[..., c], "t m f -> f t m 1").contiguous() for c in (0, 1))
+    step = _block(T * M * N * M, F)
     best = None
-    for f in range(F):
-        d = (qx[f] - kx[f][b_idx]).square_().add_((qy[f] - ky[f][b_idx]).square_())
+    for f in range(0, F, step):
+        d = (qx[f:f + step] - kx[f:f + step]).square_().add_(
+            (qy[f:f + step] - ky[f:f + step]).square_()).amin(0)
         best = d if best is None else torch.minimum(best, d, out=best)  # [T,M,N*M]
     assert best is not None
     return torch.where(ok & (best < distance * distance), best, torch.inf)

@@ -620,7 +620,7 @@ def target_bytes(cfg: TRNetConfig, num_agents: int, num_points: int) -> int:
     if cfg.attention == "dense":
         P, K, Q = cfg.num_tube_candidates(), cfg.tube_k, cfg.num_group_candidates()
         tube = 40 * (L + P) + 32 * M * P + 20 * M * K * d
-        group = 24 * M * (N * M + Q) + 40 * Q * d
+        group = 24 * M * (N * M + Q) + 8 * N * M * F + 40 * Q * d
     else:
         cap = L if cfg.max_tube_points is None else min(L, cfg.max_tube_points)
         fill = EDGE_FILL if cfg.max_tube_points is None else 1.0
