@@ -89,7 +89,10 @@ def min_sq_dist(points: Tensor, centres: Tensor) -> Tensor:
     step = _block(points.shape[0] * points.shape[1], C)
     best = None
     for j in range(0, C, step):
-        d = (px - cx[j:j + step]).square_().add_((py - cy[j:j + step]).square_()).amin(0)
+        if step == 1:  # one centre: no reduction (what torch.compile and export see)
+            d = (px - cx[j]).square_().add_((py - cy[j]).square_())
+        else:
+            d = (px - cx[j:j + step]).square_().add_((py - cy[j:j + step]).square_()).amin(0)
         best = d if best is None else torch.minimum(best, d, out=best)
     assert best is not None
     return best
@@ -106,14 +109,20 @@ def nearest_waypoint(traj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
     step = _block(points.shape[0] * points.shape[1] * points.shape[2], F)
     best = arg = None
     for f in range(0, F, step):
-        d = (px - tx[f:f + step]).square_().add_((py - ty[f:f + step]).square_())
-        d, a = d.min(0)  # the first minimum within the block
+        a: Tensor | int
+        if step == 1:  # one step: no reduction (what torch.compile and export see)
+            d, a = (px - tx[f]).square_().add_((py - ty[f]).square_()), f
+        else:
+            d = (px - tx[f:f + step]).square_().add_((py - ty[f:f + step]).square_())
+            d, a = d.min(0)  # the first minimum within the block
+            a = a + f
         if best is None or arg is None:
-            best, arg = d, a
+            best = d
+            arg = a if isinstance(a, Tensor) else torch.full_like(d, a, dtype=torch.long)
         else:
             closer = d < best  # strict: an earlier block keeps a tie
             best = torch.where(closer, d, best)
-            arg = torch.where(closer, a + f, arg)
+            arg = torch.where(closer, a, arg)
     assert best is not None and arg is not None
     return best, arg
 
@@ -207,8 +216,11 @@ def group_distances(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tenso
     step = _block(T * M * N * M, F)
     best = None
     for f in range(0, F, step):
-        d = (qx[f:f + step] - kx[f:f + step]).square_().add_(
-            (qy[f:f + step] - ky[f:f + step]).square_()).amin(0)
+        if step == 1:
+            d = (qx[f] - kx[f]).square_().add_((qy[f] - ky[f]).square_())
+        else:
+            d = (qx[f:f + step] - kx[f:f + step]).square_().add_(
+                (qy[f:f + step] - ky[f:f + step]).square_()).amin(0)
         best = d if best is None else torch.minimum(best, d, out=best)  # [T,M,N*M]
     assert best is not None
     return torch.where(ok & (best < distance * distance), best, torch.inf)
