@@ -35,6 +35,7 @@ from torch import Tensor, nn
 
 WINDOWS = 6  # window disks per mode in the lower bound (each of about F/6 waypoints)
 MARGIN = 1e-4  # metres added to the radius in the lower-bound test (float rounding)
+EXPORT_BLOCK = 6  # steps per block in an exported graph (temporaries 6x a [T,L] or [T,M,N*M])
 BLOCK_ELEMENTS = 1 << 18  # eager running minima take blocks of up to this many entries (1 MB)
 EXP_FLOOR = -80.0  # shifted attention logits are clamped here before exp (see dense_attention)
 
@@ -70,11 +71,13 @@ def tube_lower_bound(traj: Tensor, points: Tensor) -> Tensor:
 
 def _block(rows: int, n: int) -> int:
     """How many of ``n`` steps of a running minimum to take at once over ``rows`` entries: all
-    that fit :data:`BLOCK_ELEMENTS` in eager mode (fewer, larger kernels), one under
-    ``torch.compile`` / ``torch.export`` (the compiler fuses the loop; a size computed from
-    dynamic shapes would specialise the graph)."""
-    if torch.compiler.is_compiling() or torch.compiler.is_exporting() or any(
-            isinstance(x, torch.SymInt) for x in (rows, n)):
+    that fit :data:`BLOCK_ELEMENTS` in eager mode (fewer, larger kernels); a fixed
+    :data:`EXPORT_BLOCK` under ``torch.export`` (``n`` is static there, ``rows`` is not: a size
+    computed from it would specialise the graph); one under ``torch.compile``, which fuses the
+    loop."""
+    if torch.compiler.is_exporting():
+        return min(n, EXPORT_BLOCK)
+    if torch.compiler.is_compiling() or any(isinstance(x, torch.SymInt) for x in (rows, n)):
         return 1
     return max(1, min(n, BLOCK_ELEMENTS // max(rows, 1)))
 
