@@ -35,7 +35,9 @@ from torch import Tensor, nn
 
 WINDOWS = 6  # window disks per mode in the lower bound (each of about F/6 waypoints)
 MARGIN = 1e-4  # metres added to the radius in the lower-bound test (float rounding)
-EXPORT_BLOCK = 6  # steps per block in an exported graph (temporaries 6x a [T,L] or [T,M,N*M])
+# waypoints per block in an exported graph (the small per-target axes: blocks of [T,M,P] and
+# [T,M,N*M]; the tube bound over all L map points keeps one centre per step there)
+EXPORT_BLOCK = 6
 BLOCK_ELEMENTS = 1 << 18  # eager running minima take blocks of up to this many entries (1 MB)
 EXP_FLOOR = -80.0  # shifted attention logits are clamped here before exp (see dense_attention)
 
@@ -69,14 +71,14 @@ def tube_lower_bound(traj: Tensor, points: Tensor) -> Tensor:
     return min_sq_dist(points, centres).sqrt() - radius[:, None]
 
 
-def _block(rows: int, n: int) -> int:
+def _block(rows: int, n: int, export_block: int = 1) -> int:
     """How many of ``n`` steps of a running minimum to take at once over ``rows`` entries: all
     that fit :data:`BLOCK_ELEMENTS` in eager mode (fewer, larger kernels); a fixed
-    :data:`EXPORT_BLOCK` under ``torch.export`` (``n`` is static there, ``rows`` is not: a size
+    ``export_block`` under ``torch.export`` (``n`` is static there, ``rows`` is not: a size
     computed from it would specialise the graph); one under ``torch.compile``, which fuses the
     loop."""
     if torch.compiler.is_exporting():
-        return min(n, EXPORT_BLOCK)
+        return min(n, export_block)
     if torch.compiler.is_compiling() or any(isinstance(x, torch.SymInt) for x in (rows, n)):
         return 1
     return max(1, min(n, BLOCK_ELEMENTS // max(rows, 1)))
@@ -109,7 +111,7 @@ def nearest_waypoint(traj: Tensor, points: Tensor) -> tuple[Tensor, Tensor]:
     px, py = points[..., 0].contiguous(), points[..., 1].contiguous()  # [T,M,P]
     tx, ty = (rearrange(traj[..., c], "t m f -> f t m 1").contiguous() for c in (0, 1))
     F = traj.shape[2]
-    step = _block(points.shape[0] * points.shape[1] * points.shape[2], F)
+    step = _block(points.shape[0] * points.shape[1] * points.shape[2], F, EXPORT_BLOCK)
     best = arg = None
     for f in range(0, F, step):
         a: Tensor | int
