@@ -174,7 +174,7 @@ def target_indices(target_mask: Tensor, agent_mask: Tensor | None = None
     ``target_valid [B,T]``, ``T`` the most targets of any scene (at least 1), each scene's
     targets first in agent order."""
     tm = target_mask.bool() if agent_mask is None else target_mask.bool() & agent_mask.bool()
-    B, N = tm.shape
+    B = tm.shape[0]
     T = max(1, int(tm.sum(1).max())) if B else 1
     order = torch.argsort((~tm).to(torch.int8), dim=1, stable=True)[:, :T]  # targets first
     valid = torch.gather(tm, 1, order)

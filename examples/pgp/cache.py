@@ -22,9 +22,9 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from run import DATA, FUTURE, PAST, RATE_HZ, WEIGHTS, cap, every, read_nuscenes, split_by_scene  # noqa: E402
+from run import DATA, FUTURE, PAST, RATE_HZ, WEIGHTS, cap, every, read_nuscenes, split_by_scene
 
-from trnet import jobs  # noqa: E402
+from trnet import jobs
 
 
 def main() -> None:
@@ -49,8 +49,9 @@ def main() -> None:
         if not (work / name / "index.json").is_file():
             jobs.build_cache(first, part, work / name, batch_size=8,
                              meta={"split": name.split("_")[1]})
-    print(json.dumps({name: {"windows": len(p), "targets": sum(len(w.target_indices) for w in p)}
-                      for name, p in parts.items()}))
+    summary = {name: {"windows": len(p), "targets": sum(len(w.target_indices) for w in p)}
+               for name, p in parts.items()}
+    print(json.dumps({**summary, "skips": skips}))
 
 
 if __name__ == "__main__":
