@@ -3,8 +3,9 @@ attention over them.
 
 Every tensor here has a shape fixed by the ``T`` targets, ``M`` modes, ``F`` steps, ``N`` agents,
 ``L`` map points and the caps ``K`` (``tube_k``), ``G`` (``group_k``), ``P``
-(``tube_candidates``) and ``Q`` (``group_candidates``); no shape depends on the data's values, so a stage built from these
-functions exports (``torch.export``, ONNX) with dynamic batch, agents and map points.
+(``tube_candidates``) and ``Q`` (``group_candidates``); no shape depends on the data's values, so
+a stage built from these functions exports (``torch.export``, ONNX) with dynamic batch, agents,
+targets and map points.
 
 Memory: no ``[T,M,F,L]`` tensor is ever built. Distances are running minima over the small static
 axes (window centres, waypoints), in eager mode in blocks of at most :data:`BLOCK_ELEMENTS`
@@ -232,15 +233,15 @@ def group_distances(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tenso
 
 
 def group_candidates(d2: Tensor, candidates: int) -> tuple[Tensor, Tensor]:
-    """Each target's ``P`` candidate neighbour proposals: those grouped with any of its modes,
-    nearest first (by the distance to the nearest of its modes).
+    """Each target's ``Q`` (``candidates``) candidate neighbour proposals: those grouped with any
+    of its modes, nearest first (by the distance to the nearest of its modes).
 
-    ``d2 [T,M,N*M]`` from :func:`group_distances` -> ``index [T,P]`` into ``N*M`` (0 where
-    empty) and ``d2_c [T,M,P]``, the candidates' distances per mode (``inf`` where a mode does not
+    ``d2 [T,M,N*M]`` from :func:`group_distances` -> ``index [T,Q]`` into ``N*M`` (0 where
+    empty) and ``d2_c [T,M,Q]``, the candidates' distances per mode (``inf`` where a mode does not
     group it, and in every empty slot). Every grouped proposal of a target is a candidate unless
-    more than ``P`` are."""
-    d2 = _pad(d2, candidates, 2, torch.inf)  # top-P always exists
-    lb, index = d2.amin(1).topk(candidates, dim=1, largest=False)  # [T,P]
+    more than ``Q`` are."""
+    d2 = _pad(d2, candidates, 2, torch.inf)  # top-Q always exists
+    lb, index = d2.amin(1).topk(candidates, dim=1, largest=False)  # [T,Q]
     ok = torch.isfinite(lb)
     index = torch.where(ok, index, 0)
     d2_c = torch.gather(d2, 2, index[:, None].expand(-1, d2.shape[1], -1))
@@ -248,7 +249,7 @@ def group_candidates(d2: Tensor, candidates: int) -> tuple[Tensor, Tensor]:
 
 
 def select_group(d2_c: Tensor, k: int) -> Tensor:
-    """``d2_c [T,M,P]`` -> ``[T,M,P]`` bool: each mode's ``k`` nearest grouped candidates."""
+    """``d2_c [T,M,Q]`` -> ``[T,M,Q]`` bool: each mode's ``k`` nearest grouped candidates."""
     d2_k, slot = _pad(d2_c, k, 2, torch.inf).topk(k, dim=2, largest=False)  # [T,M,G]
     chosen = torch.zeros(*d2_c.shape[:2], d2_c.shape[2] + k, dtype=torch.bool,
                          device=d2_c.device).scatter(2, slot, torch.isfinite(d2_k))
@@ -261,7 +262,7 @@ def nearest_group_proposals(own: Tensor, traj: Tensor, scores: Tensor, agent_mas
                             ) -> tuple[Tensor, Tensor, Tensor]:
     """Each proposal's ``k`` nearest grouped neighbour proposals (Algorithm 2), as slots.
 
-    Args: as :func:`group_distances`; ``candidates``: the per-target cap ``P`` of
+    Args: as :func:`group_distances`; ``candidates``: the per-target cap ``Q`` of
     :func:`group_candidates` (``None``: no cap, ``N*M``).
 
     Returns ``agent [T,M,G]``, ``mode [T,M,G]`` (0 in an empty slot) and ``valid [T,M,G]``:
