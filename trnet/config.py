@@ -102,8 +102,9 @@ class TRNetConfig:
             nearest grouped neighbour proposals, padded with masks (:mod:`trnet.dense`). Both
             use the same weights, so a head trained in one mode runs in the other; when no tube
             or group exceeds its cap (and no target has more than ``tube_candidates``
-            candidate points or ``group_candidates`` grouped proposals) they agree to float rounding, otherwise dense equals edges with
-            ``max_tube_points=tube_k`` (and the nearest ``group_k`` grouped proposals).
+            candidate points or ``group_candidates`` grouped proposals) they agree to float
+            rounding, otherwise dense equals edges with ``max_tube_points=tube_k`` (and the
+            nearest ``group_k`` grouped proposals).
         tube_k: ``K``, tube points kept per proposal in the dense mode.
         group_k: ``G``, grouped neighbour proposals kept per proposal in the dense mode.
         tube_candidates: ``P``, candidate points kept per target (by a lower bound of their

@@ -1,6 +1,7 @@
 """Export a TRNet head for deployment: a ``torch.export`` program (``.pt2``) and an ONNX file.
 
-    trnet export --head DIR --out FILE [--preset av1|nuscenes] [--tube-k K] [--group-k G]
+    trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask]
+                 [--tube-k K] [--group-k G] [--tube-candidates P] [--group-candidates Q]
 
 The exported graph is :class:`DeployableHead`: the head in the dense mode (:mod:`trnet.dense`)
 with plain tensors in and out, so that no shape depends on the data. Two ways to name the
@@ -25,7 +26,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from trnet.model import TRNet, rotation, to_scene
+from trnet.model import TRNet, rotation, to_scene, zero_padding
 from trnet.types import Proposals, SceneContext
 
 INPUT_NAMES = ("trajectories", "scores", "features", "origins", "headings", "agent_mask",
@@ -71,22 +72,13 @@ class DeployableHead(nn.Module):
     def config(self):  # type: ignore[no-untyped-def]
         return self.head.config
 
-    @staticmethod
-    def _zero_padding(trajectories: Tensor, scores: Tensor, features: Tensor, origins: Tensor,
-                      headings: Tensor, am: Tensor) -> tuple[Tensor, ...]:
-        M = trajectories.shape[2]
-        return (torch.where(am[..., None, None, None], trajectories, 0.0),
-                torch.where(am[..., None], scores, 1.0 / M),
-                torch.where(am[..., None, None], features, 0.0),
-                torch.where(am[..., None], origins, 0.0), torch.where(am, headings, 0.0))
-
     def forward(self, trajectories: Tensor, scores: Tensor, features: Tensor, origins: Tensor,
                 headings: Tensor, agent_mask: Tensor, target_index: Tensor, target_valid: Tensor,
                 points: Tensor, point_types: Tensor, point_mask: Tensor) -> tuple[Tensor, ...]:
         B, N, M = trajectories.shape[:3]
         T = target_index.shape[1]
         am = agent_mask
-        traj, scores, feats, origins, headings = self._zero_padding(
+        traj, scores, feats, origins, headings = zero_padding(
             trajectories, scores, features, origins, headings, am)
         scene = SceneContext(points, point_types, point_mask)
         idx = target_index.long().clamp(0, N - 1)
@@ -135,7 +127,7 @@ class MaskDeployableHead(DeployableHead):
         B, N, M, F, _ = trajectories.shape
         am = agent_mask
         target = target_mask & am
-        traj, scores, feats, origins, headings = self._zero_padding(
+        traj, scores, feats, origins, headings = zero_padding(
             trajectories, scores, features, origins, headings, am)
         scene = SceneContext(points, point_types, point_mask)
         b_idx = torch.arange(B, device=traj.device)[:, None].expand(B, N).reshape(-1)

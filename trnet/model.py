@@ -416,19 +416,16 @@ class TRNet(nn.Module):
         cfg = self.config
         proposals.validate(dtype=next(self.parameters()).dtype)
         self._check_sizes(proposals)
-        B, N, M, F, _ = proposals.trajectories.shape
+        B = proposals.trajectories.shape[0]
         if scene is None:
             scene = SceneContext.empty(B, proposals.trajectories.device)
         scene.validate(B, cfg.num_point_types)
 
         am = proposals.agent_mask
         assert am is not None and proposals.target_mask is not None
-        # Zero every padded entry so that padding can never leak into a valid output.
-        traj = torch.where(am[..., None, None, None], proposals.trajectories, 0.0)
-        scores = torch.where(am[..., None], proposals.scores, 1.0 / M)
-        feats = torch.where(am[..., None, None], proposals.features, 0.0)
-        origins = torch.where(am[..., None], proposals.origins, 0.0)
-        headings = torch.where(am, proposals.headings, 0.0)
+        traj, scores, feats, origins, headings = zero_padding(
+            proposals.trajectories, proposals.scores, proposals.features, proposals.origins,
+            proposals.headings, am)
 
         b_idx, n_idx = proposals.target_mask.nonzero(as_tuple=True)  # [T]
         o, rot = origins[b_idx, n_idx], rotation(headings[b_idx, n_idx])  # [T,2], [T,2,2]
@@ -559,6 +556,18 @@ def check_sizes(p: Proposals, cfg: Any) -> None:
         if got != want:
             raise ValueError(f"Proposals.{name}: expected {want} (from "
                              f"{type(cfg).__name__}), got {got}")
+
+
+def zero_padding(trajectories: Tensor, scores: Tensor, features: Tensor, origins: Tensor,
+                 headings: Tensor, agent_mask: Tensor) -> tuple[Tensor, ...]:
+    """Every padded agent's entries (``agent_mask [B,N]`` false) zeroed, its scores uniform, so
+    that padding can never leak into a valid output (it may hold anything, NaN included)."""
+    am = agent_mask
+    M = trajectories.shape[2]
+    return (torch.where(am[..., None, None, None], trajectories, 0.0),
+            torch.where(am[..., None], scores, 1.0 / M),
+            torch.where(am[..., None, None], features, 0.0),
+            torch.where(am[..., None], origins, 0.0), torch.where(am, headings, 0.0))
 
 
 def scatter_targets(traj: Tensor, scores: Tensor, b: Tensor, n: Tensor, o: Tensor, rot: Tensor,
