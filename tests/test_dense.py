@@ -251,3 +251,32 @@ def test_neighbour_sizes_count_groups_and_their_union_per_target(seed):
     assert torch.equal(sizes["group"], rows.flatten(2).sum(-1).flatten().float())
     assert torch.equal(sizes["group_candidates"], rows.any(1).flatten(1).sum(-1).float())
     assert bool((sizes["group_candidates"] >= rows.flatten(2).sum(-1).amax(1)).all())
+
+
+@pytest.mark.parametrize("eq,sa,sb", [
+    ("tpi,tij->tpj", (3, 5, 2), (3, 2, 2)),
+    ("tmpi,tij->tmpj", (2, 3, 7, 2), (2, 2, 2)),
+    ("tmhc,hcd->tmhd", (2, 3, 4, 6), (4, 6, 3)),
+    ("tmpd,tmhd->tpmh", (2, 3, 7, 3), (2, 3, 4, 3)),
+    ("tpmh,tmpd->tmhd", (2, 7, 3, 4), (2, 3, 7, 3)),
+    ("tmhd,hcd->tmhc", (2, 3, 4, 3), (4, 6, 3)),
+])
+def test_small_einsum_matches_einsum(eq, sa, sb, monkeypatch):
+    from trnet.dense import small_einsum
+
+    monkeypatch.setattr(dense, "fusing", lambda: True)  # the form torch.compile traces
+    g = torch.Generator().manual_seed(len(eq))
+    a, b = torch.randn(sa, generator=g, dtype=torch.float64), torch.randn(sb, generator=g,
+                                                                          dtype=torch.float64)
+    got, want = small_einsum(eq, a, b), torch.einsum(eq, a, b)
+    assert got.shape == want.shape
+    assert torch.allclose(got, want, atol=1e-12)
+
+
+def test_small_linear_matches_linear(monkeypatch):
+    from trnet.dense import small_linear
+
+    monkeypatch.setattr(dense, "fusing", lambda: True)
+    lin = torch.nn.Linear(2, 5).double()
+    x = torch.randn(4, 3, 2, dtype=torch.float64)
+    assert torch.allclose(small_linear(lin, x), lin(x), atol=1e-12)

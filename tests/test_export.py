@@ -113,6 +113,33 @@ def test_index_program_and_onnx_reproduce_the_eager_head(exported_index, B, N, T
     assert close(want, got_onnx), max_diff(want, got_onnx)
 
 
+def test_compiled_deployable_head_reproduces_the_eager_head():
+    """``torch.compile`` of the exported module (inductor, where :func:`trnet.dense.materialise`
+    is an opaque op) gives the eager head's outputs on two scene sizes."""
+    head = small_head()
+    module = DeployableHead(head).eval()
+    compiled = torch.compile(module, fullgraph=True, dynamic=False)
+    for B, N, T, L in ((2, 6, 4, 40), (1, 9, 2, 300)):
+        x = list(example_inputs(head, B=B, N=N, L=L, seed=7 * N, targets="index", T=T))
+        x[5] = x[5].clone()
+        x[5][-1, -1] = False  # a padded agent
+        with torch.no_grad():
+            got = compiled(*x)
+        want = eager(head, x)
+        assert close(want, got), max_diff(want, got)
+
+
+def test_materialise_is_a_contiguous_copy_under_compile():
+    from trnet.dense import materialise
+
+    x = torch.randn(3, 5, 2)
+    f = torch.compile(lambda t: materialise(t.transpose(1, 2)) * 2.0, fullgraph=True)
+    got = f(x)
+    assert got.is_contiguous() and got.shape == (3, 2, 5)
+    assert torch.equal(got, x.transpose(1, 2) * 2.0)
+    assert torch.equal(materialise(x.transpose(1, 2)), x.transpose(1, 2))
+
+
 def test_index_and_mask_forms_agree():
     head = small_head()
     index_head, mask_head = DeployableHead(head), MaskDeployableHead(head)

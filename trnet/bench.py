@@ -212,10 +212,13 @@ def bench_cache(cache_dir: str, head_dir: str, batch_size: int = 32, max_batches
 
 def run(quick: bool = False, json_path: str | None = None, hivt: bool = False,
         cache: str | None = None, head: str | None = None, core: bool = True,
-        latency: bool = False, log=print) -> dict:
+        latency: bool = False, hivt_train: int = 0, data: str | None = None,
+        map_source: str | None = None, log=print) -> dict:
     """``core``: the tube and TRNet benchmarks; ``hivt``: HiVT-64 alone vs TwoStage(HiVT-64);
     ``cache`` and ``head``: a head's throughput on cached proposals; ``latency``: the p50/p99
-    table of :mod:`trnet.latency` (batch 1, one thread)."""
+    table of :mod:`trnet.latency` (batch 1, one thread); ``hivt_train``: HiVT-64 training
+    steps in one process against that many ``torchrun`` processes
+    (:mod:`trnet.adapters.hivt.train_bench`; real AV1 scenes with ``data``)."""
     torch.manual_seed(0)
     log(f"trnet bench (torch {torch.__version__}, {torch.get_num_threads()} threads)")
     results: dict = {"threads": torch.get_num_threads(), "torch": torch.__version__}
@@ -232,6 +235,13 @@ def run(quick: bool = False, json_path: str | None = None, hivt: bool = False,
         from trnet.adapters.hivt import bench as hivt_bench  # type: ignore[attr-defined]
 
         results["hivt"] = hivt_bench.run(log=log)
+    if hivt_train:
+        log(f"3b. HiVT-64 training, batch 32: one process against {hivt_train} processes")
+        from trnet.adapters.hivt import train_bench  # type: ignore[attr-defined]
+
+        results["hivt_train"] = train_bench.run(
+            steps=3 if quick else 6, rounds=1 if quick else 2, processes=hivt_train, data=data,
+            map_source=map_source, log=log)
     if cache and head:
         log("4. A TRNet head on cached proposals")
         results["cache"] = bench_cache(cache, head, log=log)

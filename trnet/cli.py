@@ -7,7 +7,7 @@
     trnet train --cache CACHE --out DIR       a TRNet head on frozen, cached proposals
     trnet eval --adapter NAME --weights DIR --data SPEC [--map SPEC] --json OUT.json
     trnet eval --cache CACHE --head DIR --json OUT.json
-    trnet bench [--quick] [--latency]
+    trnet bench [--quick] [--latency] [--hivt-train 2 --data av1:DIR --map navmap:DIR]
     trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask]
                                                                 a .pt2 program and ONNX file
 
@@ -127,6 +127,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quick", action="store_true", help="smaller sizes and fewer repetitions")
     p.add_argument("--json", default=None, help="write the measurements here")
     p.add_argument("--hivt", action="store_true", help="also HiVT-64 alone vs TwoStage(HiVT-64)")
+    p.add_argument("--hivt-train", type=int, default=0, metavar="P",
+                   help="also HiVT-64 training steps: one process against P torchrun processes "
+                        "(one thread each, the batch split between them)")
+    p.add_argument("--data", default=None, help="with --hivt-train: av1:DIR (default synthetic)")
+    p.add_argument("--map", default=None, help="with --hivt-train and --data: navmap:DIR")
     p.add_argument("--cache", default=None, help="with --head: a head's throughput on this cache")
     p.add_argument("--head", default=None, help="a TRNet folder (trnet.safetensors + config)")
     p.add_argument("--no-core", action="store_true", help="skip the tube and TRNet benchmarks")
@@ -344,7 +349,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if bool(args.cache) != bool(args.head):
         raise SystemExit("trnet bench: --cache and --head go together")
     bench.run(quick=args.quick, json_path=args.json, hivt=args.hivt, cache=args.cache,
-              head=args.head, core=not args.no_core, latency=args.latency)
+              head=args.head, core=not args.no_core, latency=args.latency,
+              hivt_train=args.hivt_train, data=args.data, map_source=args.map)
     return 0
 
 

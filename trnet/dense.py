@@ -43,6 +43,76 @@ BLOCK_ELEMENTS = 1 << 18  # eager running minima take blocks of up to this many 
 EXP_FLOOR = -80.0  # shifted attention logits are clamped here before exp (see dense_attention)
 
 
+@torch.library.custom_op("trnet::materialise", mutates_args=())
+def _materialise(x: Tensor) -> Tensor:
+    return x.clone(memory_format=torch.contiguous_format)
+
+
+@_materialise.register_fake
+def _(x: Tensor) -> Tensor:
+    return torch.empty_like(x, memory_format=torch.contiguous_format)
+
+
+_materialise.register_autograd(lambda ctx, grad: grad)
+
+
+def fusing() -> bool:
+    """True while ``torch.compile`` traces (not ``torch.export``): inductor fuses elementwise
+    work, so a few forms below are chosen for it; eager and exported graphs keep the plain ones."""
+    return torch.compiler.is_compiling() and not torch.compiler.is_exporting()
+
+
+def materialise(x: Tensor) -> Tensor:
+    """``x`` as a contiguous tensor of its own. Under ``torch.compile`` (not export) through an
+    opaque op: inductor otherwise fuses the copy into its consumer, which then reads the strided
+    source (x and y interleaved, gathered by target) and falls back to scalar code; from a buffer
+    of its own the running minima vectorise along their contiguous axis."""
+    if fusing():
+        return torch.ops.trnet.materialise(x)
+    return x.contiguous()
+
+
+SMALL = 4  # contractions over at most this many entries are multiply-adds, not matrix products
+
+
+def small_einsum(eq: str, a: Tensor, b: Tensor) -> Tensor:
+    """``torch.einsum(eq, a, b)`` (two operands, no repeated or ellipsis axes); under
+    ``torch.compile`` as a broadcast product summed over the contracted axes. For a contraction
+    over a few entries (rotating by a 2x2 matrix, the 3 edge features) the matrix product is a
+    batched GEMM with ``K <= 4``, an extern call there; as multiply-adds it fuses with its
+    neighbours. Eager and exported graphs keep the einsum (there the broadcast product would be
+    a large temporary)."""
+    if not fusing():
+        return torch.einsum(eq, a, b)
+    ins, out = eq.replace(" ", "").split("->")
+    ia, ib = ins.split(",")
+    letters = list(dict.fromkeys(ia + ib))
+
+    def spread(x: Tensor, idx: str) -> Tensor:
+        x = x.permute(*[idx.index(c) for c in letters if c in idx])
+        return x.reshape([x.shape[[c for c in letters if c in idx].index(c)]
+                          if c in idx else 1 for c in letters])
+
+    prod = spread(a, ia) * spread(b, ib)
+    summed = [k for k, c in enumerate(letters) if c not in out]
+    if summed:
+        prod = prod.sum(summed)
+    kept = [c for c in letters if c in out]
+    return prod.permute(*[kept.index(c) for c in out])
+
+
+def small_linear(lin: nn.Linear, x: Tensor) -> Tensor:
+    """``lin(x)`` for a ``Linear`` with few inputs (the 2 coordinates of a point); under
+    ``torch.compile`` as multiply-adds (see :func:`small_einsum`)."""
+    if not fusing():
+        return lin(x)
+    w = lin.weight  # [out, in]
+    y = x[..., 0:1] * w[:, 0]
+    for i in range(1, w.shape[1]):
+        y = y + x[..., i:i + 1] * w[:, i]
+    return y if lin.bias is None else y + lin.bias
+
+
 def _pad(x: Tensor, n: int, dim: int, value: float) -> Tensor:
     """Append ``n`` entries equal to ``value`` along ``dim``."""
     shape = list(x.shape)
@@ -215,9 +285,11 @@ def group_distances(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tenso
     other = torch.arange(N, device=own.device)[None] != n_idx[:, None]  # [T,N]
     ok = (agent_mask[b_idx] & other)[..., None] & (scores[b_idx] > min_score)  # [T,N,M]
     ok = ok.reshape(T, 1, N * M)
-    # [F,T,1,N*M] keys and [F,T,M,1] queries, in blocks of steps
-    kx, ky = (rearrange(traj[..., c], "b n m f -> f b 1 (n m)")[:, b_idx].contiguous()
-              for c in (0, 1))
+    # [F,T,1,N*M] keys and [F,T,M,1] queries, in blocks of steps. The scene's proposals are
+    # laid out once, planar ([2,F,B,1,N*M]), then each target's scene is taken: the inner axis
+    # N*M stays contiguous (see materialise)
+    keys = materialise(rearrange(traj, "b n m f c -> c f b 1 (n m)"))
+    kx, ky = (keys[c][:, b_idx].contiguous() for c in (0, 1))
     qx, qy = (rearrange(own[..., c], "t m f -> f t m 1").contiguous() for c in (0, 1))
     step = _block(T * M * N * M, F)
     best = None
@@ -303,9 +375,10 @@ def dense_attention(q: Tensor, parts: Sequence[tuple[nn.Linear, nn.Linear, Tenso
     H, C = q.shape[2:]
     logits = None
     for lin_k, _, u in parts:
-        qk = torch.einsum("tmhc,hcd->tmhd", q, lin_k.weight.reshape(H, C, -1))
+        ein = small_einsum if u.shape[-1] <= SMALL else torch.einsum  # the 3 edge features
+        qk = ein("tmhc,hcd->tmhd", q, lin_k.weight.reshape(H, C, -1))
         eq = "tpd,tmhd->tpmh" if u.dim() == 3 else "tmpd,tmhd->tpmh"
-        part = torch.einsum(eq, u, qk)
+        part = ein(eq, u, qk)
         logits = part if logits is None else logits + part
     assert logits is not None
     logits = logits * C ** -0.5  # [T,P,M,H]
@@ -318,9 +391,10 @@ def dense_attention(q: Tensor, parts: Sequence[tuple[nn.Linear, nn.Linear, Tenso
     alpha = ex / ex.sum(1, keepdim=True).clamp_min(torch.finfo(ex.dtype).tiny)  # [T,P,M,H]
     out = None
     for _, lin_v, u in parts:
+        ein = small_einsum if u.shape[-1] <= SMALL else torch.einsum
         eq = "tpmh,tpd->tmhd" if u.dim() == 3 else "tpmh,tmpd->tmhd"
-        pooled = torch.einsum(eq, alpha, u)
-        part = torch.einsum("tmhd,hcd->tmhc", pooled, lin_v.weight.reshape(H, C, -1))
+        pooled = ein(eq, alpha, u)
+        part = ein("tmhd,hcd->tmhc", pooled, lin_v.weight.reshape(H, C, -1))
         if lin_v.bias is not None:
             part = part + alpha.sum(1)[..., None] * lin_v.bias.reshape(H, C)
         out = part if out is None else out + part

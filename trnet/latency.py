@@ -4,8 +4,9 @@ way it can run (issue 15 §3).
 Scenes are synthetic but shaped like real ones (:func:`road_scene`): map points along a grid of
 roads, agents on the roads heading along them, modes that fan out. Sizes: AV1 (40 agents, 3,000
 points) with 1 target and with all 40, and a dense urban scene (200 agents, 20,000 points, all
-targets). Runners, one table: eager edge lists, eager dense, ``torch.compile`` of the dense head,
-the exported program (``.pt2``) and onnxruntime; the last three run the default exported graph
+targets). Runners, one table: eager edge lists, eager dense, ``torch.compile`` of the dense head
+(plain, and with inductor's ``freezing`` and ``cpp_wrapper``: the deployment settings), the
+exported program (``.pt2``) and onnxruntime; the graph runners run the default exported graph
 (:class:`trnet.export.DeployableHead`: the targets by index, so one target costs one target).
 Wall-clock percentiles are the headline; the
 median CPU time of the thread is printed beside them, since on a loaded machine wall time also
@@ -117,8 +118,13 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
         except ImportError as e:
             onnx = f"not run: {e}"
     compiled: Callable | str = "not run (--no-compile)"
+    frozen: Callable | str = "not run (--no-compile)"
     if compile:
         compiled = torch.compile(module, fullgraph=True, dynamic=False)
+        # the deployment settings: weights frozen into the graph (prepacked for the CPU's GEMM),
+        # and a C++ wrapper instead of Python between the kernels
+        frozen = torch.compile(module, fullgraph=True, dynamic=False,
+                               options={"freezing": True, "cpp_wrapper": True})
     for name, N, L, T, spacing in SCENES:
         p, s = road_scene(N, L, targets=T, spacing=spacing)
         x = graph_inputs(p, s)
@@ -130,13 +136,14 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
         with torch.no_grad():
             want = dense(p, s).trajectories[torch.arange(p.batch_size)[:, None], x[6]]
             runners = {"eager edges": lambda: edges(p, s), "eager dense": lambda: dense(p, s),
-                       "torch.compile": compiled, "exported program": lambda: program(*x),
+                       "torch.compile": compiled, "compile, frozen": frozen,
+                       "exported program": lambda: program(*x),
                        "onnxruntime": (lambda: onnx(*x)) if not isinstance(onnx, str) else onnx}
             for mode, fn in runners.items():
                 if isinstance(fn, str):
                     rows[mode] = {"skipped": fn}
                     continue
-                call = (lambda f=fn: f(*x)) if mode == "torch.compile" else fn
+                call = (lambda f=fn: f(*x)) if mode in ("torch.compile", "compile, frozen") else fn
                 try:
                     t0 = time.perf_counter()
                     first = call()
@@ -149,6 +156,8 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
                     rows[mode] = {"skipped": f"{type(e).__name__}: {str(e)[:200]}"}
                     if mode == "torch.compile":
                         compiled = rows[mode]["skipped"]
+                    if mode == "compile, frozen":
+                        frozen = rows[mode]["skipped"]
         out["scenes"][name] = rows
         log(format_rows(name, rows))
     return out

@@ -147,7 +147,7 @@ class TubeQuerySceneAttention(nn.Module):
         """``x [T*M,d]``; each target's ``P`` candidate points: ``pos [T,P,2]`` in its frame,
         ``types [T,P]``; per mode ``offset [T,M,P,3]`` and ``mask [T,M,P]`` (the mode's
         ``tube_k`` nearest tube points)."""
-        psi = self.norm_kv(self.point_proj(pos) + self.type_embed(types))  # [T,P,d]
+        psi = self.norm_kv(dense.small_linear(self.point_proj, pos) + self.type_embed(types))
         parts = [(self.lin_k, self.lin_v, psi)]
         if self.edge_features and offset is not None:
             parts.append((self.edge_k, self.edge_v, offset))
@@ -327,19 +327,22 @@ class RefinementStage(nn.Module):
         radius = self.tube_radius
         # one padded point, so that an empty candidate's index 0 exists in a scene with no map
         pmask = dense._pad(scene.point_mask[b_idx], 1, 1, False)  # [T,L+1]
-        rel_pts = dense._pad(scene.points[b_idx] - o[:, None], 1, 1, 0.0)  # target-centred
-        rel_pts = torch.where(pmask[..., None], rel_pts, 0.0).detach()
+        # target-centred, built planar ([T,2,L+1], viewed as [T,L+1,2]) from the scene's points
+        # so that the distances' inner axis L is contiguous (see dense.materialise)
+        planar = dense.materialise(rearrange(scene.points.detach(), "b l c -> b c l"))
+        rel_pts = dense._pad(planar[b_idx] - o.detach()[..., None], 1, 2, 0.0)
+        rel_pts = torch.where(pmask[:, None], rel_pts, 0.0).transpose(1, 2)  # [T,L+1,2]
         types = dense._pad(scene.point_types[b_idx].long(), 1, 1, 0)
         rel_own = own.detach() - o[:, None, None]
         index, ok, cand = dense.tube_candidates(rel_own, rel_pts, pmask, radius,
                                                 cfg.num_tube_candidates())
         mask, dist, nearest = dense.select_nearest(rel_own, cand, ok, radius, cfg.tube_k)
-        pos = torch.einsum("tpi,tij->tpj", cand, rot)
+        pos = dense.small_einsum("tpi,tij->tpj", cand, rot)  # [T,P,2] in the target's frame
         types = torch.where(ok, torch.gather(types, 1, index), 0)
         offset = None
         if cfg.tube_edge_features:
             wp = torch.gather(rel_own, 2, nearest[..., None].expand(-1, -1, -1, 2))  # [T,M,P,2]
-            near_local = torch.einsum("tmpi,tij->tmpj", cand[:, None] - wp, rot)
+            near_local = dense.small_einsum("tmpi,tij->tmpj", cand[:, None] - wp, rot)
             offset = torch.cat([near_local, dist[..., None]], -1) / max(radius, 1.0)
             offset = torch.where(mask[..., None], offset, 0.0)
         return pos, types, offset, mask
@@ -366,8 +369,8 @@ class RefinementStage(nn.Module):
             S = cfg.neighbour_samples
             steps = torch.linspace(F - 1, 0, S, device=traj.device).round().long().flip(0)
             nb = traj[:, :, :, steps].reshape(B * N * M, S, 2).index_select(0, row)
-            nb_local = torch.einsum("tqsi,tij->tqsj", nb.reshape(*index.shape, S, 2)
-                                    - o[:, None, None], rot) / max(cfg.group_distance, 1.0)
+            nb_local = dense.small_einsum("tqsi,tij->tqsj", nb.reshape(*index.shape, S, 2)
+                                          - o[:, None, None], rot) / max(cfg.group_distance, 1.0)
             dh = headings.reshape(-1).index_select(0, agent_row.flatten()).reshape(index.shape)
             dh = dh - headings[b_idx, n_idx][:, None]
             rel = torch.cat([rearrange(nb_local, "t q s c -> t q (s c)"), dh.cos()[..., None],

@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch import nn
+from torch import Tensor, nn
 
 from trnet.atomic import atomic_write_text
 from trnet.checkpoint import load_strict, load_tensors, read_metadata, save_tensors
@@ -93,6 +93,24 @@ def init_distributed() -> tuple[int, int, torch.device]:
         torch.cuda.set_device(local)
         return rank, world, torch.device("cuda", local)
     return rank, world, torch.device("cpu")
+
+
+def global_mean(parts: Iterable[tuple[Tensor, Tensor]]) -> Tensor:
+    """Sum of means, as the whole data-parallel batch's: ``parts`` holds ``(mean, count)`` of
+    this rank's share (e.g. HiVT's ``reg`` over its observed steps and ``cls`` over its agents).
+    Returns ``world * sum(mean * count / total_count)``, the counts summed over the ranks, so
+    that DDP's averaging of the ranks' gradients gives the gradient of the means over the whole
+    batch, as one process computes them (up to the order of float additions). One process:
+    ``sum(mean)``."""
+    parts = list(parts)
+    _, world = dist_info()
+    if world == 1:
+        return sum((m for m, _ in parts[1:]), parts[0][0])
+    counts = torch.stack([c.detach().float().reshape(()) for _, c in parts])
+    totals = counts.clone()
+    dist.all_reduce(totals)
+    weights = world * counts / totals.clamp_min(1.0)
+    return sum(m * w for (m, _), w in zip(parts, weights.unbind()))
 
 
 def epoch_indices(n: int, epoch: int, seed: int, rank: int, world: int,

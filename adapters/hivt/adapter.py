@@ -98,6 +98,7 @@ class HiVTAdapter:
         self.target_rule = targets
         self.with_loss = with_loss
         self.last_report: dict[str, int] = {}
+        self.last_loss: dict[str, Tensor] = {}  # HiVT's loss parts of the last training call
 
     # --- detection and sizes -----------------------------------------------------------------
     @classmethod
@@ -138,11 +139,15 @@ class HiVTAdapter:
 
     # --- the call ----------------------------------------------------------------------------
     def __call__(self, predictor: nn.Module, batch: Any) -> tuple[Proposals, SceneContext]:
-        T, _, _ = self._sizes(predictor)
-        inp = self.inputs(predictor, batch)
+        """``predictor`` may be wrapped in ``DistributedDataParallel``: it is called as given
+        (so that DDP sees the forward) and read through ``.module``."""
+        net = predictor.module if isinstance(predictor, nn.parallel.DistributedDataParallel) \
+            else predictor
+        T, _, _ = self._sizes(net)
+        inp = self.inputs(net, batch)
         run_copy = HiVTInputs({k: _clone(v) for k, v in inp.items()})
         captured: list[Tensor] = []
-        handle = predictor.decoder.aggr_embed.register_forward_hook(
+        handle = net.decoder.aggr_embed.register_forward_hook(
             lambda _m, _i, out: captured.append(out))
         try:
             y_hat, pi = predictor(run_copy)
@@ -150,10 +155,11 @@ class HiVTAdapter:
             handle.remove()
         if not captured:
             raise RuntimeError("HiVTAdapter: decoder.aggr_embed was not called by the forward")
-        rotate = bool(getattr(predictor, "rotate", True))
+        rotate = bool(getattr(net, "rotate", True))
         proposals = self._proposals(inp, y_hat, pi, captured[-1], T, batch, rotate)
         if self.with_loss and predictor.training and get_field(inp, "y") is not None:
             loss = hivt_training_loss(inp, y_hat, pi, T, rotate)
+            self.last_loss = loss  # its parts and their counts (data-parallel training)
             proposals = proposals.replace(first_stage_loss=loss["total"])
         return proposals, self._scene(inp, batch, T)
 

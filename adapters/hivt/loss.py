@@ -36,19 +36,23 @@ def hivt_loss(y_hat: Tensor, pi: Tensor, y_local: Tensor, reg_mask: Tensor) -> d
     """``y_hat`` ``[M,N,H,4]``, ``pi`` ``[N,M]``, ``y_local`` ``[N,H,2]`` (each agent's future in
     its own frame, relative to its current position), ``reg_mask`` ``[N,H]`` bool.
 
-    Returns ``{"reg", "cls", "total"}``; zeros (with gradient) when no step is observed."""
+    Returns ``{"reg", "cls", "total"}``; zeros (with gradient) when no step is observed; and
+    ``"reg_items"``, ``"cls_items"``: how many entries each mean is over (observed steps times
+    2 coordinates; agents with an observed step), so that data-parallel ranks can rebuild the
+    whole batch's means (:func:`trnet.train.global_mean`)."""
     valid_steps = reg_mask.sum(-1)
     cls_mask = valid_steps > 0
+    counts = {"reg_items": valid_steps.sum() * 2.0, "cls_items": cls_mask.sum() * 1.0}
     if not bool(cls_mask.any()):
         zero = y_hat.sum() * 0 + pi.sum() * 0
-        return {"reg": zero, "cls": zero, "total": zero}
+        return {"reg": zero, "cls": zero, "total": zero, **counts}
     err = (torch.linalg.vector_norm(y_hat[..., :2] - y_local, dim=-1) * reg_mask).sum(-1)  # [M,N]
     best = err.argmin(dim=0)
     y_best = y_hat[best, torch.arange(y_hat.shape[1], device=y_hat.device)]
     reg = laplace_nll(y_best[reg_mask], y_local[reg_mask])
     soft = F.softmax(-err[:, cls_mask] / valid_steps[cls_mask], dim=0).t().detach()
     cls = soft_target_cross_entropy(pi[cls_mask], soft)
-    return {"reg": reg, "cls": cls, "total": reg + cls}
+    return {"reg": reg, "cls": cls, "total": reg + cls, **counts}
 
 
 def hivt_training_loss(data: Any, y_hat: Tensor, pi: Tensor, historical_steps: int = 20,

@@ -2,6 +2,13 @@
 choice made on a validation split carved from the training sequences.
 
     python examples/hivt/train_long.py --work /work/runs/hivt-long --epochs 64
+    # or on both cores, one thread each (the batch of 32 split 16 + 16, the same loss):
+    torchrun --nproc_per_node=2 examples/hivt/train_long.py --work /work/runs/hivt-long
+
+With ``torchrun`` each process takes its share of every batch (positions ``rank``, ``rank +
+world``, ... of the epoch's order, so the shares of step k are the one-process batch k) and the
+loss is the whole batch's means (:func:`trnet.train.global_mean`), so the step is the
+one-process step up to float rounding; dropout draws from each process's own random stream.
 
 The split (fixed, stated in docs/results.md):
 
@@ -47,7 +54,7 @@ from trnet.checkpoint import atomic_write_text
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
 from trnet.metrics import ForecastMetrics
 from trnet.train import (STATE_NAME, TrainConfig, cosine_schedule, epoch_indices, fit,
-                         save_train_state)
+                         global_mean, init_distributed, save_train_state)
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[1].parent / "shared" / "data"
@@ -191,14 +198,24 @@ def main() -> None:
         state.parent.mkdir(parents=True, exist_ok=True)
         restart_state(Path(args.restart_from), state, model, tcfg, steps)
 
+    _, world = init_distributed()
+    if args.batch_size % world:
+        raise SystemExit(f"--batch-size: expected a multiple of the {world} processes, got "
+                         f"{args.batch_size}")
+    per_rank = args.batch_size // world  # the batch is split across processes, not multiplied
+
     def batches(epoch, rank, world):  # type: ignore[no-untyped-def]
+        # rank r takes positions r, r + world, ... of the epoch's order, so step k's shares
+        # together are the one-process batch k
         order = epoch_indices(len(fit_set), epoch, tcfg.seed, rank, world)
-        for k in range(0, len(order), args.batch_size):
-            yield make_batch([fit_set[i] for i in order[k:k + args.batch_size]])
+        for k in range(0, len(order), per_rank):
+            yield make_batch([fit_set[i] for i in order[k:k + per_rank]])
 
     def loss(m, batch):  # type: ignore[no-untyped-def]
-        proposals, _ = adapter(m, batch)
-        return {"total": proposals.first_stage_loss}
+        adapter(m, batch)
+        parts = adapter.last_loss  # the whole batch's means, whatever the number of processes
+        return {"total": global_mean([(parts["reg"], parts["reg_items"]),
+                                      (parts["cls"], parts["cls_items"])])}
 
     def on_epoch_end(epoch, m):  # type: ignore[no-untyped-def]
         save_safetensors(m, work / "epochs" / f"epoch-{epoch:03d}.safetensors")
