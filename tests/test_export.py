@@ -129,6 +129,21 @@ def test_compiled_deployable_head_reproduces_the_eager_head():
         assert close(want, got), max_diff(want, got)
 
 
+@pytest.mark.slow  # AOTInductor compiles the graph's kernels with a C++ compiler: minutes
+def test_program_compiled_by_aotinductor_reproduces_the_eager_head(tmp_path):
+    from trnet.export import load_compiled
+
+    head = small_head()
+    paths = export(head, tmp_path / "head.pt2", onnx=False, aot=True)
+    run = load_compiled(paths["compiled"])
+    for B, N, T, L in ((2, 6, 4, 40), (1, 9, 2, 300)):  # dynamic shapes: one package
+        x = list(example_inputs(head, B=B, N=N, L=L, seed=3 * N, targets="index", T=T))
+        with torch.no_grad():
+            got = run(*x)
+        want = eager(head, x)
+        assert close(want, got), max_diff(want, got)
+
+
 def test_materialise_is_a_contiguous_copy_under_compile():
     from trnet.dense import materialise
 

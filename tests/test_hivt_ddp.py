@@ -61,3 +61,34 @@ def test_two_processes_give_the_one_process_gradient():
     assert res["max_relative_grad_diff"] < 1e-5, res["max_relative_grad_diff"]
     per_step = res["sides"]["2 processes"][0]["peak_rss_gib_per_step"]
     assert len(per_step) == 2 and all(len(r) == 1 for r in per_step)  # both ranks reported
+
+
+@pytest.mark.slow  # two short HiVT-64 runs on real AV1 files
+def test_train_long_runs_in_one_and_in_two_processes(shared_data, tmp_path):
+    """examples/hivt/train_long.py on 60 AV1 files, one epoch, alone and under torchrun: both
+    take the same number of steps of the same batches and write their epoch log."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    repo = Path(__file__).resolve().parents[1]
+    script = str(repo / "examples" / "hivt" / "train_long.py")
+    args = ["--epochs", "2", "--stop-after", "1", "--batch-size", "4", "--limit", "60",
+            "--data", str(shared_data)]
+    env = dict(os.environ, OMP_NUM_THREADS="1")
+    logs = {}
+    for name, launch in (("one", [sys.executable, script]),
+                         ("two", [sys.executable, "-m", "torch.distributed.run",
+                                  "--nproc_per_node=2", "--master_port=29657", script])):
+        work = tmp_path / name
+        proc = subprocess.run(launch + ["--work", str(work)] + args, env=env,
+                              capture_output=True, text=True, timeout=900)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+        logs[name] = json.loads((work / "hivt_train" / "log" / "epoch-000.json").read_text())
+        assert (work / "epochs" / "epoch-000.safetensors").is_file()
+    assert logs["one"]["batches"] == logs["two"]["batches"] > 0
+    assert logs["one"]["step"] == logs["two"]["step"]
+    for name in logs:
+        assert 0.0 < logs[name]["val_minFDE6"] < 100.0

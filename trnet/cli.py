@@ -157,6 +157,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="index: target_index/target_valid [B,T] in, [B,T,...] out (cost follows "
                         "T); mask: target_mask [B,N] in, every agent slot refined")
     p.add_argument("--no-onnx", action="store_true", help="only the .pt2 program")
+    p.add_argument("--aot", action="store_true",
+                   help="also FILE_aot.pt2: the program compiled by AOTInductor (C++, no Python)")
     p.set_defaults(func=cmd_export)
 
     try:
@@ -357,7 +359,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 def cmd_export(args: argparse.Namespace) -> int:
     from trnet.export import export
 
-    paths = export(args.head, args.out, onnx=not args.no_onnx, preset=args.preset,
+    paths = export(args.head, args.out, onnx=not args.no_onnx, preset=args.preset, aot=args.aot,
                    targets=args.targets, tube_k=args.tube_k, group_k=args.group_k,
                    tube_candidates=args.tube_candidates,
                    group_candidates=args.group_candidates)

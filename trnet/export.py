@@ -256,6 +256,23 @@ def export_program(module: DeployableHead, path: str | Path) -> Path:
     return path
 
 
+def compile_program(program_path: str | Path, path: str | Path) -> Path:
+    """A saved ``.pt2`` program compiled ahead of time by AOTInductor into a package (``path``,
+    also ``.pt2``): the graph's kernels as a shared library, loaded by
+    :func:`load_compiled` here or by ``torch::inductor::AOTIModelPackageLoader`` in C++, without
+    Python. Dynamic batch, agents, targets and points as in the program; needs a C++ compiler
+    (minutes)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    program = torch.export.load(str(program_path))
+    return Path(torch._inductor.aoti_compile_and_package(program, package_path=str(path)))
+
+
+def load_compiled(path: str | Path) -> Any:
+    """A package from :func:`compile_program` as a callable (the program's inputs and outputs)."""
+    return torch._inductor.aoti_load_package(str(path))
+
+
 def export_onnx(module: DeployableHead, path: str | Path) -> Path:
     """The same graph as ONNX (the dynamo exporter; needs ``onnxscript``)."""
     path = Path(path)
@@ -270,8 +287,10 @@ def export_onnx(module: DeployableHead, path: str | Path) -> Path:
 
 
 def export(head: TRNet | str | Path, out: str | Path, onnx: bool = True,
-           preset: str | None = None, targets: str = "index", **caps: Any) -> dict[str, Path]:
-    """Write ``out`` as a ``.pt2`` program and (with ``onnx``) the ONNX file beside it.
+           preset: str | None = None, targets: str = "index", aot: bool = False,
+           **caps: Any) -> dict[str, Path]:
+    """Write ``out`` as a ``.pt2`` program and (with ``onnx``) the ONNX file beside it; with
+    ``aot`` also the program compiled by AOTInductor (``FILE_aot.pt2``, :func:`compile_program`).
 
     Args:
         head: a :class:`~trnet.TRNet` or a folder written by ``save_pretrained``.
@@ -282,7 +301,7 @@ def export(head: TRNet | str | Path, out: str | Path, onnx: bool = True,
             (:class:`MaskDeployableHead`).
         caps: overrides of those (``tube_k=...``).
 
-    Returns ``{"program": path, "onnx": path}``.
+    Returns ``{"program": path, "onnx": path, "compiled": path}`` (those written).
     """
     if not isinstance(head, TRNet):
         head = TRNet.from_pretrained(head)
@@ -296,6 +315,9 @@ def export(head: TRNet | str | Path, out: str | Path, onnx: bool = True,
     paths = {"program": export_program(module, stem.with_name(stem.name + ".pt2"))}
     if onnx:
         paths["onnx"] = export_onnx(module, stem.with_name(stem.name + ".onnx"))
+    if aot:
+        paths["compiled"] = compile_program(paths["program"],
+                                            stem.with_name(stem.name + "_aot.pt2"))
     return paths
 
 

@@ -6,7 +6,8 @@ roads, agents on the roads heading along them, modes that fan out. Sizes: AV1 (4
 points) with 1 target and with all 40, and a dense urban scene (200 agents, 20,000 points, all
 targets). Runners, one table: eager edge lists, eager dense, ``torch.compile`` of the dense head
 (plain, and with inductor's ``freezing`` and ``cpp_wrapper``: the deployment settings), the
-exported program (``.pt2``) and onnxruntime; the graph runners run the default exported graph
+exported program (``.pt2``, run by PyTorch op by op, and compiled ahead of time by AOTInductor,
+as C++ runs it) and onnxruntime; the graph runners run the default exported graph
 (:class:`trnet.export.DeployableHead`: the targets by index, so one target costs one target).
 Wall-clock percentiles are the headline; the
 median CPU time of the thread is printed beside them, since on a loaded machine wall time also
@@ -90,8 +91,8 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
         log=print) -> dict:
     """The latency table (see the module docstring); returns it as a dict."""
     from trnet import TRNet, TRNetConfig
-    from trnet.export import (PRESETS, DeployableHead, OnnxHead, export_onnx, export_program,
-                              graph_inputs, load_program)
+    from trnet.export import (PRESETS, DeployableHead, OnnxHead, compile_program, export_onnx,
+                              export_program, graph_inputs, load_compiled, load_program)
     from trnet.neighbour_stats import neighbour_sizes, summarise
 
     torch.set_num_threads(1)
@@ -109,8 +110,17 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
     out: dict = {"threads": 1, "torch": torch.__version__, "caps": caps, "scenes": {}}
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        program = load_program(export_program(module, Path(tmp) / "head.pt2"))
+        program_path = export_program(module, Path(tmp) / "head.pt2")
+        program = load_program(program_path)
         out["export_program_s"] = time.perf_counter() - t0
+        aot: Callable | str = "not run (--no-compile)"
+        if compile:
+            try:
+                t0 = time.perf_counter()
+                aot = load_compiled(compile_program(program_path, Path(tmp) / "head_aot.pt2"))
+                out["compile_program_s"] = time.perf_counter() - t0
+            except Exception as e:  # noqa: BLE001 - no C++ compiler, say why
+                aot = f"not run: {type(e).__name__}: {str(e)[:200]}"
         try:
             t0 = time.perf_counter()
             onnx = OnnxHead(export_onnx(module, Path(tmp) / "head.onnx"), threads=1)
@@ -138,6 +148,8 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
             runners = {"eager edges": lambda: edges(p, s), "eager dense": lambda: dense(p, s),
                        "torch.compile": compiled, "compile, frozen": frozen,
                        "exported program": lambda: program(*x),
+                       "program, AOTInductor": (lambda: aot(*x)) if not isinstance(aot, str)
+                       else aot,
                        "onnxruntime": (lambda: onnx(*x)) if not isinstance(onnx, str) else onnx}
             for mode, fn in runners.items():
                 if isinstance(fn, str):
@@ -148,8 +160,8 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
                     t0 = time.perf_counter()
                     first = call()
                     rows[mode] = {"first_call_s": time.perf_counter() - t0}
-                    got = first[0] if isinstance(first, tuple) else first.trajectories
-                    if mode != "eager edges":
+                    got = first[0] if isinstance(first, (tuple, list)) else first.trajectories
+                    if mode not in ("eager edges", "eager dense"):  # dense: the reference
                         rows[mode]["max_diff_vs_eager_dense"] = float((got - want).abs().max())
                     rows[mode].update(percentiles(call, reps))
                 except Exception as e:  # noqa: BLE001 - report why a runner could not run
@@ -170,9 +182,9 @@ def format_rows(name: str, rows: dict) -> str:
         if mode == "sizes":
             continue
         if "skipped" in r:
-            lines.append(f"    {mode:<17} skipped: {r['skipped']}")
+            lines.append(f"    {mode:<20} skipped: {r['skipped']}")
         else:
-            lines.append(f"    {mode:<17} p50 {r['p50_ms']:8.2f} ms  p99 {r['p99_ms']:8.2f} ms  "
+            lines.append(f"    {mode:<20} p50 {r['p50_ms']:8.2f} ms  p99 {r['p99_ms']:8.2f} ms  "
                          f"(cpu p50 {r['cpu_p50_ms']:8.2f} ms; first call "
                          f"{r['first_call_s']:6.2f} s)")
     return "\n".join(lines)

@@ -198,7 +198,7 @@ def main() -> None:
         state.parent.mkdir(parents=True, exist_ok=True)
         restart_state(Path(args.restart_from), state, model, tcfg, steps)
 
-    _, world = init_distributed()
+    _, world, _ = init_distributed()
     if args.batch_size % world:
         raise SystemExit(f"--batch-size: expected a multiple of the {world} processes, got "
                          f"{args.batch_size}")
