@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 from pathlib import Path
 
 import pytest
@@ -113,6 +114,12 @@ def test_index_program_and_onnx_reproduce_the_eager_head(exported_index, B, N, T
     assert close(want, got_onnx), max_diff(want, got_onnx)
 
 
+needs_compiler = pytest.mark.skipif(
+    not any(shutil.which(c) for c in ("c++", "g++", "clang++")),
+    reason="torch.compile and AOTInductor on CPU need a C++ compiler, and none is on PATH")
+
+
+@needs_compiler
 def test_compiled_deployable_head_reproduces_the_eager_head():
     """``torch.compile`` of the exported module (inductor, where :func:`trnet.dense.materialise`
     is an opaque op) gives the eager head's outputs on two scene sizes."""
@@ -129,6 +136,7 @@ def test_compiled_deployable_head_reproduces_the_eager_head():
         assert close(want, got), max_diff(want, got)
 
 
+@needs_compiler
 @pytest.mark.slow  # AOTInductor compiles the graph's kernels with a C++ compiler: minutes
 def test_program_compiled_by_aotinductor_reproduces_the_eager_head(tmp_path):
     from trnet.export import load_compiled
@@ -144,6 +152,7 @@ def test_program_compiled_by_aotinductor_reproduces_the_eager_head(tmp_path):
         assert close(want, got), max_diff(want, got)
 
 
+@needs_compiler
 def test_materialise_is_a_contiguous_copy_under_compile():
     from trnet.dense import materialise
 
