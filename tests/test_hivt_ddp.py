@@ -84,7 +84,7 @@ def test_train_long_runs_in_one_and_in_two_processes(shared_data, tmp_path):
                                   "--nproc_per_node=2", "--master_port=29657", script])):
         work = tmp_path / name
         proc = subprocess.run(launch + ["--work", str(work)] + args, env=env,
-                              capture_output=True, text=True, timeout=900)
+                              capture_output=True, text=True, timeout=900, check=False)
         assert proc.returncode == 0, proc.stderr[-3000:]
         logs[name] = json.loads((work / "hivt_train" / "log" / "epoch-000.json").read_text())
         assert (work / "epochs" / "epoch-000.safetensors").is_file()

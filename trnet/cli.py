@@ -8,7 +8,7 @@
     trnet eval --adapter NAME --weights DIR --data SPEC [--map SPEC] --json OUT.json
     trnet eval --cache CACHE --head DIR --json OUT.json
     trnet bench [--quick] [--latency] [--hivt-train 2 --data av1:DIR --map navmap:DIR]
-    trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask]
+    trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask] [--aot]
                                                                 a .pt2 program and ONNX file
 
 Data specs: ``av1:DIR``, ``av2:DIR``, ``scenarionet:DIR``, ``sim:DIR``, ``scenes:DIR``, ``compact:FILE``; map spec

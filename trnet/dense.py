@@ -72,7 +72,7 @@ def materialise(x: Tensor) -> Tensor:
     return x.contiguous()
 
 
-SMALL = 4  # contractions over at most this many entries are multiply-adds, not matrix products
+SMALL = 4  # attention parts with at most this many features: multiply-adds under torch.compile
 
 
 def small_einsum(eq: str, a: Tensor, b: Tensor) -> Tensor:

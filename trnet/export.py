@@ -1,7 +1,7 @@
 """Export a TRNet head for deployment: a ``torch.export`` program (``.pt2``) and an ONNX file.
 
     trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask]
-                 [--tube-k K] [--group-k G] [--tube-candidates P] [--group-candidates Q]
+                 [--tube-k K] [--group-k G] [--tube-candidates P] [--group-candidates Q] [--aot]
 
 The exported graph is :class:`DeployableHead`: the head in the dense mode (:mod:`trnet.dense`)
 with plain tensors in and out, so that no shape depends on the data. Two ways to name the

@@ -91,8 +91,17 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
         log=print) -> dict:
     """The latency table (see the module docstring); returns it as a dict."""
     from trnet import TRNet, TRNetConfig
-    from trnet.export import (PRESETS, DeployableHead, OnnxHead, compile_program, export_onnx,
-                              export_program, graph_inputs, load_compiled, load_program)
+    from trnet.export import (
+        PRESETS,
+        DeployableHead,
+        OnnxHead,
+        compile_program,
+        export_onnx,
+        export_program,
+        graph_inputs,
+        load_compiled,
+        load_program,
+    )
     from trnet.neighbour_stats import neighbour_sizes, summarise
 
     torch.set_num_threads(1)
@@ -106,7 +115,6 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
     dense = TRNet(dataclasses.replace(edges.config, attention="dense", **caps)).eval()
     dense.load_state_dict(edges.state_dict())
     module = DeployableHead(edges, **caps)
-    runners: dict[str, Callable | str] = {}
     out: dict = {"threads": 1, "torch": torch.__version__, "caps": caps, "scenes": {}}
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -127,14 +135,16 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
             out["export_onnx_s"] = time.perf_counter() - t0
         except ImportError as e:
             onnx = f"not run: {e}"
-    compiled: Callable | str = "not run (--no-compile)"
-    frozen: Callable | str = "not run (--no-compile)"
+    # the runners that take the graph's inputs; a string says why one does not run
+    graph: dict[str, Callable | str] = {"torch.compile": "not run (--no-compile)",
+                                        "compile, frozen": "not run (--no-compile)"}
     if compile:
-        compiled = torch.compile(module, fullgraph=True, dynamic=False)
+        graph["torch.compile"] = torch.compile(module, fullgraph=True, dynamic=False)
         # the deployment settings: weights frozen into the graph (prepacked for the CPU's GEMM),
         # and a C++ wrapper instead of Python between the kernels
-        frozen = torch.compile(module, fullgraph=True, dynamic=False,
-                               options={"freezing": True, "cpp_wrapper": True})
+        graph["compile, frozen"] = torch.compile(module, fullgraph=True, dynamic=False,
+                                                 options={"freezing": True, "cpp_wrapper": True})
+    graph.update({"exported program": program, "program, AOTInductor": aot, "onnxruntime": onnx})
     for name, N, L, T, spacing in SCENES:
         p, s = road_scene(N, L, targets=T, spacing=spacing)
         x = graph_inputs(p, s)
@@ -145,17 +155,15 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
         reps = urban_repeat if N > 100 else repeat
         with torch.no_grad():
             want = dense(p, s).trajectories[torch.arange(p.batch_size)[:, None], x[6]]
-            runners = {"eager edges": lambda: edges(p, s), "eager dense": lambda: dense(p, s),
-                       "torch.compile": compiled, "compile, frozen": frozen,
-                       "exported program": lambda: program(*x),
-                       "program, AOTInductor": (lambda: aot(*x)) if not isinstance(aot, str)
-                       else aot,
-                       "onnxruntime": (lambda: onnx(*x)) if not isinstance(onnx, str) else onnx}
-            for mode, fn in runners.items():
-                if isinstance(fn, str):
-                    rows[mode] = {"skipped": fn}
+            runners: dict[str, Callable | str] = {
+                "eager edges": lambda p=p, s=s: edges(p, s),
+                "eager dense": lambda p=p, s=s: dense(p, s)}
+            runners.update({mode: fn if isinstance(fn, str) else (lambda f=fn, x=x: f(*x))
+                            for mode, fn in graph.items()})
+            for mode, call in runners.items():
+                if isinstance(call, str):
+                    rows[mode] = {"skipped": call}
                     continue
-                call = (lambda f=fn: f(*x)) if mode in ("torch.compile", "compile, frozen") else fn
                 try:
                     t0 = time.perf_counter()
                     first = call()
@@ -166,10 +174,8 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
                     rows[mode].update(percentiles(call, reps))
                 except Exception as e:  # noqa: BLE001 - report why a runner could not run
                     rows[mode] = {"skipped": f"{type(e).__name__}: {str(e)[:200]}"}
-                    if mode == "torch.compile":
-                        compiled = rows[mode]["skipped"]
-                    if mode == "compile, frozen":
-                        frozen = rows[mode]["skipped"]
+                    if mode in ("torch.compile", "compile, frozen"):  # do not recompile
+                        graph[mode] = rows[mode]["skipped"]
         out["scenes"][name] = rows
         log(format_rows(name, rows))
     return out

@@ -75,10 +75,13 @@ def transformed(scene: Scene, angle: float, shift) -> Scene:
                  map_types=scene.map_types.copy(), city=scene.city, meta=dict(scene.meta))
 
 
-def av1_sized_scenes(batch: int = 32, seed: int = 0) -> list[Scene]:
+def av1_sized_scenes(batch: int = 32, seed: int = 0, spread: int = 0) -> list[Scene]:
     """Scenes of Argoverse 1 size for benchmarks: 38 agents over 50 steps within 48 m of the
     centre and 16 roads of 38 points. Built with :func:`~trnet.adapters.hivt.build_scenes`,
     32 of them give per scene about 630 agent pairs within 50 m per step, 550 lane vectors and
-    6,900 lane-agent edges (the official benchmark's scenes: 617, 545 and 7,692)."""
-    return [synthetic_scene(seed + b, n_agents=38, n_roads=16, road_points=(38, 38),
-                            extent=48.0, scene_id=str(b)) for b in range(batch)]
+    6,900 lane-agent edges (the official benchmark's scenes: 617, 545 and 7,692). ``spread``:
+    scene ``b`` has ``38 - spread + (7 b) mod (2 spread + 1)`` agents instead (scenes that
+    differ in size, about 38 on average)."""
+    return [synthetic_scene(seed + b, n_agents=38 - spread + (7 * b) % (2 * spread + 1),
+                            n_roads=16, road_points=(38, 38), extent=48.0, scene_id=str(b))
+            for b in range(batch)]

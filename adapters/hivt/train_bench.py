@@ -31,7 +31,7 @@ def _batches(data: str | None, map_source: str | None, steps: int, batch_size: i
              ) -> tuple[list, object]:
     """``steps`` groups of ``batch_size`` scenes (real AV1 with ``data``) and the batcher."""
     from trnet.adapters.hivt.first_stage import make_batcher
-    from trnet.adapters.hivt.synthetic import synthetic_scene
+    from trnet.adapters.hivt.synthetic import av1_sized_scenes
 
     if data:
         from trnet.data.sources import load_scenes
@@ -39,11 +39,8 @@ def _batches(data: str | None, map_source: str | None, steps: int, batch_size: i
         scenes, _ = load_scenes(data, map_source, past=20, future=30,
                                 limit=steps * batch_size, progress=False)
     else:
-        # AV1-sized (as trnet.adapters.hivt.synthetic.av1_sized_scenes), 33 to 43 agents, so
-        # that the processes' shares differ in agents and observed steps
-        scenes = [synthetic_scene(i, n_agents=33 + (7 * i) % 11, n_roads=16, road_points=(38, 38),
-                                  extent=48.0, scene_id=str(i))
-                  for i in range(steps * batch_size)]
+        # 33 to 43 agents, so that the processes' shares differ in agents and observed steps
+        scenes = av1_sized_scenes(steps * batch_size, spread=5)
     if len(scenes) < steps * batch_size:
         raise SystemExit(f"train_bench: expected {steps * batch_size} scenes, got {len(scenes)}")
     make = make_batcher(20, 30)
@@ -54,6 +51,7 @@ def worker(args: argparse.Namespace) -> None:
     """One process of one side: ``warmup + steps`` training steps; rank 0 writes the JSON."""
     import torch.distributed as dist
     from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
+
     from trnet.train import global_mean, init_distributed
 
     torch.set_num_threads(1)
@@ -114,7 +112,7 @@ def _side(processes: int, args: argparse.Namespace, out: Path, port: int) -> dic
         cmd = [sys.executable, "-m", "torch.distributed.run", f"--nproc_per_node={processes}",
                f"--master_port={port}", "-m"] + cmd[2:]
     env = dict(os.environ, OMP_NUM_THREADS="1")
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True)
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
     if proc.returncode:
         raise RuntimeError(f"train_bench ({processes} processes) failed:\n{proc.stderr[-3000:]}")
     return json.loads(out.read_text())

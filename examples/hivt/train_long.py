@@ -53,8 +53,16 @@ from trnet.adapters.hivt.loss import hivt_training_loss
 from trnet.checkpoint import atomic_write_text
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
 from trnet.metrics import ForecastMetrics
-from trnet.train import (STATE_NAME, TrainConfig, cosine_schedule, epoch_indices, fit,
-                         global_mean, init_distributed, save_train_state)
+from trnet.train import (
+    STATE_NAME,
+    TrainConfig,
+    cosine_schedule,
+    epoch_indices,
+    fit,
+    global_mean,
+    init_distributed,
+    save_train_state,
+)
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[1].parent / "shared" / "data"
