@@ -7,10 +7,10 @@ from pathlib import Path
 import torch
 import torch.distributed as dist
 
-from trnet import jobs
-from trnet.cache import ProposalCache
-from trnet.checkpoint import save_tensors
-from trnet.train import TrainConfig, init_distributed
+from trnet.io.cache import ProposalCache
+from trnet.io.checkpoint import save_tensors
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig, init_distributed
 
 if __name__ == "__main__":
     torch.set_num_threads(1)
@@ -18,8 +18,8 @@ if __name__ == "__main__":
     rank, world, _ = init_distributed()
     assert world == 2, world
     cache = ProposalCache(cache_dir)
-    hcfg = jobs.head_config_for(cache, d_model=16, num_heads=2)
-    head = jobs.train_head(cache, out, hcfg, TrainConfig(epochs=2, batch_size=4, seed=3),
+    hcfg = training_jobs.head_config_for(cache, d_model=16, num_heads=2)
+    head = training_jobs.train_head(cache, out, hcfg, TrainConfig(epochs=2, batch_size=4, seed=3),
                            progress=False, resume=False)
     save_tensors(out / f"rank{rank}.safetensors", head.state_dict())
     dist.barrier()

@@ -32,13 +32,13 @@ from helpers import random_inputs
 
 torch.set_num_threads(1)
 
-import trnet.atomic
+import trnet.io.atomic
 from trnet import TRNet, TRNetConfig
-from trnet.cache import ProposalCache, write_cache
 from trnet.data.scene import Scene
 from trnet.data.store import load_scenes_dir, save_scenes
 from trnet.errors import TrnetError
-from trnet.train import STATE_NAME, TrainConfig, fit, load_train_state
+from trnet.io.cache import ProposalCache, write_cache
+from trnet.training.loop import STATE_NAME, TrainConfig, fit, load_train_state
 
 
 # --- killing at the k-th step -----------------------------------------------------------------

@@ -334,7 +334,7 @@ def store_subject() -> Subject:
 def cache_subject() -> Subject:
     from fault_worker import cache_batches, cache_content
 
-    from trnet.cache import write_cache
+    from trnet.io.cache import write_cache
 
     def build(d: Path) -> Path:
         write_cache(cache_batches(0), d / "cache", scenes_per_shard=2)

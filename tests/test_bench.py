@@ -2,8 +2,9 @@
 
 import torch
 
-from trnet import bench
+from trnet.bench import suite as bench
 from trnet.cli import main
+from trnet.training import jobs as training_jobs
 
 
 def test_bench_tube_checks_the_vectorised_mask_against_the_loop():
@@ -17,13 +18,13 @@ def test_bench_tube_checks_the_vectorised_mask_against_the_loop():
 def test_bench_trnet_and_cache_throughput(tmp_path):
     from test_train import make_cache
 
-    from trnet import TRNet, jobs
-    from trnet.cache import ProposalCache
+    from trnet import TRNet
+    from trnet.io.cache import ProposalCache
 
     r = bench.bench_trnet(B=2, N=3, L=40, M=2, F=5, D=8, log=lambda *_: None)
     assert r["forward_scenes_per_s"] > 0 and r["train_scenes_per_s"] > 0
     cache = ProposalCache(make_cache(tmp_path / "cache"))
-    head = TRNet(jobs.head_config_for(cache, d_model=16, num_heads=2))
+    head = TRNet(training_jobs.head_config_for(cache, d_model=16, num_heads=2))
     head.save_pretrained(tmp_path / "head")
     before = {k: v.clone() for k, v in head.state_dict().items()}
     out = bench.bench_cache(str(tmp_path / "cache"), str(tmp_path / "head"), batch_size=4,

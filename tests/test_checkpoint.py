@@ -10,7 +10,8 @@ import torch
 
 import trnet
 from trnet import TRNet, TRNetConfig
-from trnet.checkpoint import (
+from trnet.errors import CheckpointError
+from trnet.io.checkpoint import (
     CONFIG_NAME,
     WEIGHTS_NAME,
     atomic_write,
@@ -18,7 +19,6 @@ from trnet.checkpoint import (
     read_metadata,
     save_tensors,
 )
-from trnet.errors import CheckpointError
 
 
 def head(**kw):

@@ -10,10 +10,14 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from trnet.adapters.constant_velocity import (
+    FEATURE_DIM,
+    ConstantVelocity,
+    ConstantVelocityAdapter,
+    ConstantVelocityConfig,
+)
 
 from trnet import TRNet, TRNetConfig
-from trnet.constant_velocity import (FEATURE_DIM, ConstantVelocity, ConstantVelocityAdapter,
-                                     ConstantVelocityConfig)
 from trnet.data.batch import collate
 from trnet.data.scene import Scene
 
@@ -144,14 +148,14 @@ def test_cli_takes_your_own_first_stage_as_an_import_path(tmp_path, capsys, monk
     import sys
 
     from trnet import cli
-    from trnet.cache import ProposalCache
     from trnet.data.store import save_scenes
+    from trnet.io.cache import ProposalCache
 
     (tmp_path / "my_first_stage.py").write_text(
         "from trnet import jobs\n"
         "def make(weights_dir):\n"
         "    assert weights_dir is None\n"
-        "    return jobs.cv_first_stage(None, 20, 30)\n"
+        "    return cv_first_stage(None, 20, 30)\n"
         "def wrong(weights_dir):\n"
         "    return 42\n")
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -174,7 +174,7 @@ def test_type_map_covers_every_av2_type():
 def test_cli_converts_to_the_store(scene, tmp_path, capsys):
     import argparse
 
-    from trnet.data.cli import add_data_parser
+    from trnet.cli.data import add_data_parser
     from trnet.data.store import load_scenes_dir
 
     parser = argparse.ArgumentParser(prog="trnet")

@@ -7,8 +7,7 @@ from pathlib import Path
 import pytest
 
 import trnet
-from trnet import demo
-from trnet.cli import main
+from trnet.cli import demo, main
 from trnet.data.compact import load_compact
 
 ASSETS = Path(trnet.__file__).parent / "assets"
@@ -90,7 +89,7 @@ def test_demo_train_needs_sim(tmp_path):
 
 
 def test_train_demo_trains_on_out_of_fold_proposals_and_the_demo_loads_its_weights(tmp_path):
-    from trnet.cache import ProposalCache
+    from trnet.io.cache import ProposalCache
 
     train, held, _ = demo.demo_split()
     train, held = train[:12], held[:3]

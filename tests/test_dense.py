@@ -13,8 +13,9 @@ from helpers import perturb, random_inputs
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trnet import SceneContext, TRNet, TRNetConfig, dense
-from trnet.ops import group_mask_reference, tube_mask_reference
+from trnet import SceneContext, TRNet, TRNetConfig
+from trnet.model import neighbours as dense
+from trnet.model.masks import group_mask_reference, tube_mask_reference
 
 
 def head(p, seed=0, **kw):
@@ -239,7 +240,7 @@ def test_config_fields_validate_and_old_configs_load_as_edges(tmp_path):
 @settings(max_examples=10, deadline=None)
 @given(seed=st.integers(0, 10_000))
 def test_neighbour_sizes_count_groups_and_their_union_per_target(seed):
-    from trnet.neighbour_stats import neighbour_sizes
+    from trnet.bench.neighbours import neighbour_sizes
 
     p, s = random_inputs(B=2, N=4, M=3, F=6, L=40, seed=seed, spread=4.0)
     cfg = TRNetConfig(feature_dim=p.feature_dim, num_modes=3, horizon=6, group_distance=6.0,
@@ -262,7 +263,7 @@ def test_neighbour_sizes_count_groups_and_their_union_per_target(seed):
     ("tmhd,hcd->tmhc", (2, 3, 4, 3), (4, 6, 3)),
 ])
 def test_small_einsum_matches_einsum(eq, sa, sb, monkeypatch):
-    from trnet.dense import small_einsum
+    from trnet.model.neighbours import small_einsum
 
     monkeypatch.setattr(dense, "fusing", lambda: True)  # the form torch.compile traces
     g = torch.Generator().manual_seed(len(eq))
@@ -274,7 +275,7 @@ def test_small_einsum_matches_einsum(eq, sa, sb, monkeypatch):
 
 
 def test_small_linear_matches_linear(monkeypatch):
-    from trnet.dense import small_linear
+    from trnet.model.neighbours import small_linear
 
     monkeypatch.setattr(dense, "fusing", lambda: True)
     lin = torch.nn.Linear(2, 5).double()

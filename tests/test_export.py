@@ -11,9 +11,11 @@ from pathlib import Path
 import pytest
 import torch
 from helpers import perturb
+from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 
 from trnet import TRNet, TRNetConfig
-from trnet.export import (
+from trnet.adapter import load_first_stage
+from trnet.deploy.export import (
     DeployableHead,
     MaskDeployableHead,
     OnnxHead,
@@ -23,6 +25,7 @@ from trnet.export import (
     load_program,
     target_indices,
 )
+from trnet.training import jobs as training_jobs
 from trnet.types import Proposals, SceneContext
 
 REPO = Path(__file__).resolve().parents[1]
@@ -139,7 +142,7 @@ def test_compiled_deployable_head_reproduces_the_eager_head():
 @needs_compiler
 @pytest.mark.slow  # AOTInductor compiles the graph's kernels with a C++ compiler: minutes
 def test_program_compiled_by_aotinductor_reproduces_the_eager_head(tmp_path):
-    from trnet.export import load_compiled
+    from trnet.deploy.export import load_compiled
 
     head = small_head()
     paths = export(head, tmp_path / "head.pt2", onnx=False, aot=True)
@@ -154,7 +157,7 @@ def test_program_compiled_by_aotinductor_reproduces_the_eager_head(tmp_path):
 
 @needs_compiler
 def test_materialise_is_a_contiguous_copy_under_compile():
-    from trnet.dense import materialise
+    from trnet.model.neighbours import materialise
 
     x = torch.randn(3, 5, 2)
     f = torch.compile(lambda t: materialise(t.transpose(1, 2)) * 2.0, fullgraph=True)
@@ -230,7 +233,7 @@ def test_cli_export_writes_the_program(tmp_path):
 def caps_without_truncation(head: TRNet, p: Proposals, scene: SceneContext) -> dict:
     """Dense caps at which nothing of this batch is truncated (every agent a target), at every
     cascade stage: stage k pools around stage k-1's output, with its own tube radius."""
-    from trnet.neighbour_stats import neighbour_sizes
+    from trnet.bench.neighbours import neighbour_sizes
 
     every = p.replace(target_mask=p.agent_mask)
     with torch.no_grad():
@@ -270,15 +273,14 @@ def check_real_batch(head: TRNet, p: Proposals, scene: SceneContext, tmp_path: P
 
 @pytest.mark.slow  # two exports of a full-size head: minutes on a loaded CPU
 def test_exported_hivt_head_reproduces_it_on_real_av1_batches(shared_data, tmp_path):
-    from trnet import jobs
-    from trnet.cache import ProposalCache
     from trnet.data.sources import load_scenes
+    from trnet.io.cache import ProposalCache
 
     weights = REPO / "examples" / "hivt" / "weights"
-    first = jobs.load_first_stage("hivt", weights / "first_stage")
+    first = load_first_stage("hivt", weights / "first_stage")
     scenes, _ = load_scenes(f"av1:{shared_data / 'av1'}", f"navmap:{shared_data / 'av1-navmap'}",
                             limit=3, progress=False)
-    jobs.build_cache(first, scenes, tmp_path / "cache", batch_size=3, progress=False)
+    training_jobs.build_cache(first, scenes, tmp_path / "cache", batch_size=3, progress=False)
     batch = next(ProposalCache(tmp_path / "cache").batches(3))
     head = TRNet.from_pretrained(weights / "trnet")
     check_real_batch(head, batch.proposals, batch.scene, tmp_path)
@@ -286,24 +288,23 @@ def test_exported_hivt_head_reproduces_it_on_real_av1_batches(shared_data, tmp_p
 
 @pytest.mark.slow
 def test_exported_pgp_head_reproduces_it_on_real_nuscenes_batches(shared_data, tmp_path):
-    from trnet import jobs
-    from trnet.cache import ProposalCache
     from trnet.data.sources import load_scenes
+    from trnet.io.cache import ProposalCache
 
     weights = REPO / "examples" / "pgp" / "weights"
-    info = jobs.read_weights_info(weights)
-    first = jobs.load_first_stage("pgp", weights / "first_stage")
+    info = weights.read_weights_info(weights)
+    first = load_first_stage("pgp", weights / "first_stage")
     scenes, _ = load_scenes(f"scenarionet:{shared_data / 'scenarionet' / 'nuscenes_0'}",
                             past=info["past"], future=info["future"], limit=1, progress=False)
     scenes = scenes[:2]
-    jobs.build_cache(first, scenes, tmp_path / "cache", batch_size=2, progress=False)
+    training_jobs.build_cache(first, scenes, tmp_path / "cache", batch_size=2, progress=False)
     batch = next(ProposalCache(tmp_path / "cache").batches(2))
     head = TRNet.from_pretrained(weights / "trnet")
     check_real_batch(head, batch.proposals, batch.scene, tmp_path)
 
 
 def test_presets_are_valid_configs():
-    from trnet.export import PRESETS
+    from trnet.deploy.export import PRESETS
 
     for caps in PRESETS.values():
         dataclasses.replace(TRNetConfig(16, 3, 8), attention="dense", **caps)
@@ -311,11 +312,11 @@ def test_presets_are_valid_configs():
 
 @pytest.mark.slow
 def test_exported_demo_head_reproduces_it_on_the_bundled_scenes(tmp_path):
-    from trnet import demo, jobs
+    from trnet.cli import demo
 
     _, held, _ = demo.demo_split(demo.ASSETS / "scenes")
     weights = demo.ASSETS / "weights"
-    first = jobs.baseline_first_stage(weights / "first_stage", max_agents=demo.MAX_AGENTS)
+    first = baseline_first_stage(weights / "first_stage", max_agents=demo.MAX_AGENTS)
     with torch.no_grad():
         p, scene = first.adapter(first.predictor, first.make_batch(held[:4]))
     check_real_batch(TRNet.from_pretrained(weights / "trnet"), p.detach(), scene, tmp_path)

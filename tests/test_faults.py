@@ -23,7 +23,6 @@ from fuzz_cases import SHARED, av1_csv, run_all, synthetic_av1_rows, synthetic_s
 from helpers import random_inputs
 
 from trnet import TRNet, TRNetConfig
-from trnet.cache import ProposalCache, write_cache
 from trnet.cli import main as cli_main
 from trnet.data import collate
 from trnet.data.av1 import AV1FormatError, read_av1_dir, read_av1_file
@@ -33,7 +32,8 @@ from trnet.data.safe_pickle import safe_loads
 from trnet.data.scenarionet import ScenarioNetFormatError, read_scenarionet_dir
 from trnet.data.store import load_scenes_dir, save_scenes
 from trnet.errors import DataError
-from trnet.provenance import ProvenanceWarning, warn_if_other_first_stage
+from trnet.io.cache import ProposalCache, write_cache
+from trnet.io.provenance import ProvenanceWarning, warn_if_other_first_stage
 from trnet.types import SceneContext
 
 HERE = Path(__file__).resolve().parent
@@ -400,7 +400,7 @@ def test_nan_in_a_padded_map_point_changes_nothing():
 
 
 def test_atomic_write_fsyncs(tmp_path, monkeypatch):
-    from trnet import atomic
+    from trnet.io import atomic
 
     synced = []
     real = os.fsync

@@ -20,9 +20,9 @@ from trnet.adapters.hivt import (
 )
 from trnet.adapters.hivt.decoder import MLPDecoder
 from trnet.adapters.hivt.graph import rotation_matrices
-from trnet.adapters.hivt.synthetic import synthetic_scene, transformed
 
 from trnet.adapter import resolve_adapter
+from trnet.bench.synthetic import synthetic_scene, transformed
 from trnet.data.batch import collate
 from trnet.point_types import ROAD_CENTERLINE
 from trnet.types import Proposals
@@ -268,7 +268,7 @@ def test_no_map_gives_an_empty_scene_context(port: HiVT) -> None:
 
 
 def test_twostage_wraps_the_port() -> None:
-    from trnet.model import TRNet
+    from trnet.model.trnet import TRNet
 
     two = TRNet.wrap(HiVT())
     assert isinstance(two.adapter, HiVTAdapter)
@@ -424,7 +424,7 @@ def test_batch_without_windows_takes_lanes_from_the_map_points(port: HiVT) -> No
 def test_first_stage_folder_round_trip(tmp_path: Path) -> None:
     from trnet.adapters.hivt import load_first_stage, save_first_stage
 
-    from trnet.jobs import load_first_stage as load_named
+    from trnet.adapter import load_first_stage as load_named
 
     torch.manual_seed(3)
     m = HiVT().eval()
@@ -446,7 +446,7 @@ def test_first_stage_without_lanes_ignores_the_map(tmp_path: Path) -> None:
     proposals are those of the same scenes with no map, while the batch keeps its map points."""
     from trnet.adapters.hivt import save_first_stage
 
-    from trnet.jobs import load_first_stage as load_named
+    from trnet.adapter import load_first_stage as load_named
 
     torch.manual_seed(4)
     m = HiVT().eval()

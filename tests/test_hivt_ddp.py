@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from trnet.train import global_mean
+from trnet.training.loop import global_mean
 
 
 def test_global_mean_in_one_process_is_the_sum_of_the_means():
@@ -30,7 +30,8 @@ def test_plain_averaging_of_the_halves_would_differ():
     """The control for the next test: on the benchmark's batches the two halves' own means,
     averaged (plain DDP), are not the whole batch's gradient; weighted by their counts they are."""
     from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
-    from trnet.adapters.hivt.train_bench import _batches
+
+    from trnet.bench.hivt_train import _batches
 
     torch.manual_seed(0)
     groups, make = _batches(None, None, 1, 4)

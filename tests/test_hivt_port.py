@@ -25,7 +25,8 @@ from trnet.adapters.hivt import (
     save_safetensors,
 )
 from trnet.adapters.hivt.graph import rotation_matrices, scatter_sum, segment_softmax
-from trnet.adapters.hivt.synthetic import synthetic_scene
+
+from trnet.bench.synthetic import synthetic_scene
 
 torch.set_num_threads(1)
 FIXTURE = Path(__file__).parent / "fixtures" / "hivt_official_keys.json"

@@ -11,7 +11,13 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trnet.metrics import ForecastMetrics, evaluate, evaluate_many, paired_bootstrap, per_sample
+from trnet.evaluation.metrics import (
+    ForecastMetrics,
+    evaluate,
+    evaluate_many,
+    paired_bootstrap,
+    per_sample,
+)
 
 KEYS = ("minADE", "minFDE", "MR", "brier_minFDE")
 

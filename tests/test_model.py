@@ -7,7 +7,7 @@ import torch
 from helpers import perturb, random_inputs, rigid
 
 from trnet import Proposals, SceneContext, TRNet, TRNetConfig
-from trnet.metrics import evaluate
+from trnet.evaluation.metrics import evaluate
 
 
 def make_model(p, seed=0, fresh=False, **kw):
@@ -200,8 +200,8 @@ def test_overfits_a_known_correction():
 
 
 def test_max_tube_points_keeps_the_nearest_points_of_each_tube():
-    from trnet.model import rotation, to_local
-    from trnet.ops import tube_mask_reference
+    from trnet.model.frames import rotation
+    from trnet.model.masks import tube_mask_reference
 
     p, s = random_inputs(B=1, N=2, M=3, L=80, seed=4)
     m = make_model(p, max_tube_points=4)

@@ -4,7 +4,7 @@ import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from trnet.ops import (
+from trnet.model.masks import (
     edge_attention,
     edge_softmax,
     group_mask,

@@ -330,7 +330,7 @@ def test_rejects_non_pgp_predictor():
 
 
 def test_trnet_wrap_picks_the_pgp_adapter_and_infers_sizes():
-    from trnet.model import TRNet
+    from trnet.model.trnet import TRNet
     port = small_pgp()
     two = TRNet.wrap(port)
     assert isinstance(two.adapter, PGPAdapter)

@@ -202,7 +202,7 @@ def test_adapter_reports_pgp_loss_in_training_mode_only():
 
 @needs_data
 def test_example_end_to_end_and_reproduced_by_the_cli(tmp_path):
-    from trnet.cli import main as cli
+    from trnet import cli
 
     ex = load_example()
     work, weights = tmp_path / "work", tmp_path / "weights"
@@ -243,7 +243,7 @@ def test_example_end_to_end_and_reproduced_by_the_cli(tmp_path):
 
 @needs_data
 def test_committed_weights_evaluate_through_the_cli(tmp_path):
-    from trnet.cli import main as cli
+    from trnet import cli
 
     weights = REPO / "examples" / "pgp" / "weights"
     if not (weights / "weights.json").is_file():

@@ -59,7 +59,7 @@ def test_cli_pipeline(tmp_path, capsys):
 
 
 def test_weights_trained_with_a_map_need_it(tmp_path, capsys):
-    from trnet.jobs import write_weights_info
+    from trnet.io.weights import write_weights_info
 
     write_weights_info(tmp_path, {"adapter": "baseline", "map": "navmap"})
     rc = main(["eval", "--weights", str(tmp_path), "--data", "av1:/nonexistent"])

@@ -13,7 +13,7 @@ from hypothesis import strategies as st
 
 import trnet.model as model_mod
 from trnet import TRNet, TRNetConfig
-from trnet.ops import tube_mask
+from trnet.model.masks import tube_mask
 
 
 def head(p, seed=0, **kw):
@@ -174,7 +174,7 @@ def test_config_checks_and_legacy_defaults(tmp_path):
 def test_a_head_saved_before_the_cascade_loads(tmp_path):
     """The state-dict layout before ``stages`` (top-level layers) still loads, to the same
     outputs."""
-    from trnet.checkpoint import CONFIG_NAME, WEIGHTS_NAME, save_tensors
+    from trnet.io.checkpoint import CONFIG_NAME, WEIGHTS_NAME, save_tensors
 
     p, s = random_inputs(seed=8)
     new = perturb(head(p, identity_init=False), seed=4).eval()

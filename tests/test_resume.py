@@ -5,7 +5,7 @@ import torch
 from torch import nn
 
 from trnet.errors import ResumeError
-from trnet.train import TrainConfig, fit
+from trnet.training.loop import TrainConfig, fit
 
 
 def run(out, fingerprint="data-A", resume=True, allow_extend=False, **cfg):

@@ -166,7 +166,7 @@ def test_options_are_checked():
 
 
 def _run_cli(argv):
-    from trnet.data.cli import add_data_parser
+    from trnet.cli.data import add_data_parser
 
     parser = argparse.ArgumentParser(prog="trnet")
     add_data_parser(parser.add_subparsers(dest="command", required=True))

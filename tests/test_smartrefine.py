@@ -11,17 +11,17 @@ import torch
 from helpers import perturb, random_inputs, rigid
 from test_model import synthetic_correction, transform
 
-import trnet.smartrefine as sr
+import trnet.heads.smartrefine as sr
 from trnet import Proposals, Refined, SceneContext
-from trnet.metrics import evaluate
-from trnet.model import rotation, to_local
-from trnet.smartrefine import (
+from trnet.evaluation.metrics import evaluate
+from trnet.heads.smartrefine import (
     SmartRefine,
     SmartRefineConfig,
     adaptive_radius,
     anchor_frames,
     context_edges,
 )
+from trnet.model.frames import rotation, to_local
 
 
 def head(p, seed=0, fresh=False, **kw):

@@ -1,21 +1,33 @@
 """trnet: TRNet trajectory refinement (R-Pred, ICCV 2023) as a second stage for any predictor.
 
-    from trnet import TRNet
-    model = TRNet.wrap(my_predictor, adapter=my_adapter)   # -> TwoStage
-    refined = model(batch)                                 # -> Refined
+    import trnet
+    model = trnet.wrap(my_predictor, adapter=my_adapter)         # -> TwoStage (= TRNet.wrap)
+    refined = model(batch)                                       # -> Refined
     print(trnet.format_table(trnet.evaluate(model, val_batches)))  # before/after + bootstrap
+
+The top level holds the public API and the contract: the types (:mod:`trnet.types`), the config
+(:mod:`trnet.config`), the adapter protocol and first stages (:mod:`trnet.adapter`),
+:class:`TwoStage` and :func:`wrap` (:mod:`trnet.twostage`) and the errors (:mod:`trnet.errors`).
+The subpackages: ``model``, ``heads``, ``io``, ``data``, ``training``, ``evaluation``,
+``deploy``, ``cli``, ``bench`` (docs/design.md draws the tree).
 """
 
+from trnet import _compat
 from trnet._version import __version__
-from trnet.adapter import Adapter, CallableAdapter, HookAdapter
+from trnet.adapter import Adapter, CallableAdapter, FirstStage, HookAdapter
 from trnet.config import TRNetConfig
-from trnet.model import TRNet
-from trnet.twostage import TwoStage
+from trnet.evaluation.evaluators import evaluate, format_table
+from trnet.model.masks import group_mask, tube_mask
+from trnet.model.trnet import TRNet
+from trnet.twostage import TwoStage, wrap
 from trnet.types import Proposals, Refined, SceneContext
+
+_compat.install()
 
 __all__ = [
     "Adapter",
     "CallableAdapter",
+    "FirstStage",
     "HookAdapter",
     "Proposals",
     "Refined",
@@ -26,14 +38,7 @@ __all__ = [
     "__version__",
     "evaluate",
     "format_table",
+    "group_mask",
+    "tube_mask",
+    "wrap",
 ]
-
-
-def __getattr__(name: str):  # type: ignore[no-untyped-def]
-    """``trnet.evaluate`` / ``trnet.format_table`` (:mod:`trnet.evaluation`), imported on first
-    use so that ``import trnet`` stays light."""
-    if name in ("evaluate", "format_table"):
-        import importlib
-
-        return getattr(importlib.import_module("trnet.evaluation"), name)
-    raise AttributeError(f"module 'trnet' has no attribute {name!r}")

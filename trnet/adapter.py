@@ -26,7 +26,8 @@ When the predictor is trained end to end, an adapter reports the first stage's o
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
 
 from torch import Tensor, nn
@@ -35,13 +36,14 @@ from trnet.types import Proposals, SceneContext
 
 AdapterOutput = tuple[Proposals, SceneContext]
 
-# Bundled adapters, imported lazily so that `import trnet` stays light.
-BUNDLED_ADAPTERS = (
-    ("trnet.baseline", "BaselineAdapter"),
-    ("trnet.constant_velocity", "ConstantVelocityAdapter"),
-    ("trnet.adapters.hivt", "HiVTAdapter"),
-    ("trnet.adapters.pgp", "PGPAdapter"),
-)
+# The bundled first stages, by CLI name: (module, adapter class, loader of a weights folder).
+# Imported only when used, so that `import trnet` stays light.
+BUNDLED: dict[str, tuple[str, str, str]] = {
+    "baseline": ("trnet.adapters.baseline", "BaselineAdapter", "load_first_stage"),
+    "cv": ("trnet.adapters.constant_velocity", "ConstantVelocityAdapter", "load_first_stage"),
+    "hivt": ("trnet.adapters.hivt", "HiVTAdapter", "load_first_stage"),
+    "pgp": ("trnet.adapters.pgp", "PGPAdapter", "load_first_stage"),
+}
 
 
 @runtime_checkable
@@ -139,7 +141,7 @@ def resolve_adapter(predictor: nn.Module, adapter: Any = None) -> Adapter:
     if hasattr(predictor, "trnet_adapter"):
         return predictor.trnet_adapter()
     tried = []
-    for module, name in BUNDLED_ADAPTERS:
+    for module, name, _ in BUNDLED.values():
         try:
             cls = getattr(importlib.import_module(module), name)
         except (ImportError, AttributeError):
@@ -156,3 +158,42 @@ def resolve_adapter(predictor: nn.Module, adapter: Any = None) -> Adapter:
 def _is_adapter_object(obj: Any) -> bool:
     # A class instance with __call__ (not a bare function) is taken as a full adapter.
     return not hasattr(obj, "__code__") and callable(obj)
+
+
+# --------------------------------------------------------------------------------------------
+# First stages: a predictor, its adapter and how to batch scenes for it
+# --------------------------------------------------------------------------------------------
+class FirstStage:
+    """A loaded first stage: the module, its adapter, and how to batch scenes for it."""
+
+    def __init__(self, predictor: nn.Module, adapter: Any,
+                 make_batch: Callable[[Sequence[Any]], Any]) -> None:
+        self.predictor, self.adapter, self.make_batch = predictor, adapter, make_batch
+
+
+def load_first_stage(name: str, directory: str | Path | None) -> FirstStage:
+    """A first stage by name: a bundled one (:data:`BUNDLED`), or your own as an import
+    path ``"package.module:function"``, where ``function(directory) -> FirstStage`` builds it
+    from its weights folder (``directory``, ``None`` when no ``--weights`` was given)."""
+    if ":" in name:
+        module, _, fn = name.partition(":")
+        try:
+            loader = getattr(importlib.import_module(module), fn)
+        except (ImportError, AttributeError) as e:
+            raise ImportError(f"--adapter {name}: cannot import {fn!r} from {module!r} ({e}); "
+                              "expected MODULE:CALLABLE with CALLABLE(weights_dir) -> "
+                              "trnet.FirstStage") from e
+        first = loader(directory)
+        if not isinstance(first, FirstStage):
+            raise TypeError(f"--adapter {name}: expected {fn}(weights_dir) to return a "
+                            f"trnet.FirstStage, got {type(first).__name__}")
+        return first
+    if name not in BUNDLED:
+        raise ValueError(f"unknown adapter {name}; bundled: {', '.join(sorted(BUNDLED))}; or "
+                         "MODULE:CALLABLE (CALLABLE(weights_dir) -> trnet.FirstStage)")
+    module, _, fn = BUNDLED[name]
+    try:
+        loader = getattr(importlib.import_module(module), fn)
+    except (ImportError, AttributeError) as e:
+        raise ImportError(f"--adapter {name}: {module}.{fn} is not available ({e})") from e
+    return loader(directory)

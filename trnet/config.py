@@ -11,7 +11,6 @@ from typing import Any
 
 from trnet.point_types import NUM_POINT_TYPES
 
-
 SCORE_HEADS = ("concat", "per_mode")
 ATTENTION_MODES = ("edges", "dense")
 # Fields added after heads were first shipped: a saved config without them is read with the

@@ -18,7 +18,7 @@ from torch import Tensor, nn
 
 from trnet.adapter import Adapter, resolve_adapter
 from trnet.config import TRNetConfig
-from trnet.model import TRNet
+from trnet.model.trnet import TRNet
 from trnet.types import Proposals, Refined, SceneContext
 
 
@@ -147,3 +147,26 @@ def _device_of(module: nn.Module) -> torch.device:
     for b in module.buffers():
         return b.device
     return torch.device("cpu")
+
+
+def wrap(predictor: nn.Module, adapter: Any = None, config: TRNetConfig | None = None,
+         freeze: bool = True, example_batch: Any = None) -> TwoStage:
+    """Wrap a first stage and a fresh TRNet head into a :class:`TwoStage` (PEFT's
+    ``get_peft_model``). ``adapter``: see :func:`trnet.adapter.resolve_adapter` (default: picked
+    for bundled predictors); ``config``: the head's (default: inferred from ``example_batch``);
+    ``freeze``: keep the predictor fixed. ``TRNet.wrap`` is this function."""
+    return TwoStage.build(predictor, adapter=adapter, config=config, freeze=freeze,
+                          example_batch=example_batch)
+
+
+def _wrap(cls: type, predictor: nn.Module, adapter: Any = None,
+          config: TRNetConfig | None = None, freeze: bool = True,
+          example_batch: Any = None) -> TwoStage:
+    return wrap(predictor, adapter=adapter, config=config, freeze=freeze,
+                example_batch=example_batch)
+
+
+_wrap.__doc__ = wrap.__doc__
+# TRNet.wrap delegates to wrap. Set here, beside TwoStage, so that the model never imports this
+# module (TRNet is always importable without TwoStage; trnet's __init__ imports both).
+TRNet.wrap = classmethod(_wrap)  # type: ignore[attr-defined]

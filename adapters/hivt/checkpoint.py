@@ -23,7 +23,7 @@ from torch import Tensor
 from trnet.adapters.hivt.model import HiVT, HiVTConfig
 
 from trnet import errors
-from trnet.checkpoint import atomic_write, load_tensors, save_tensors
+from trnet.io.checkpoint import atomic_write, load_tensors, save_tensors
 
 CONFIG_KEY = "hivt_config"
 FORMAT = "trnet.hivt/1"

@@ -51,7 +51,7 @@ def make_batcher(past: int, future: int,  # type: ignore[no-untyped-def]
 
 def load_first_stage(directory: str | Path):  # type: ignore[no-untyped-def]
     """``trnet.jobs.FirstStage`` for a folder written by :func:`save_first_stage`."""
-    from trnet.jobs import FirstStage
+    from trnet.adapter import FirstStage
 
     directory = Path(directory)
     weights = directory / WEIGHTS_FILE

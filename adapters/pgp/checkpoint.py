@@ -15,8 +15,8 @@ from pathlib import Path
 
 import torch
 
-from trnet.checkpoint import atomic_write_text, load_strict, load_tensors, save_tensors
 from trnet.errors import CheckpointError, reading
+from trnet.io.checkpoint import atomic_write_text, load_strict, load_tensors, save_tensors
 
 from .config import PGPConfig
 from .model import PGP

@@ -25,9 +25,9 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from trnet.checkpoint import atomic_write_text
 from trnet.data.batch import collate
 from trnet.data.scene import Scene
+from trnet.io.checkpoint import atomic_write_text
 
 from .adapter import PGPAdapter
 from .checkpoint import load_pgp, save_pgp
@@ -67,7 +67,7 @@ def save_first_stage(model: PGP, directory: str | Path, **options: Any) -> Path:
 
 def load_first_stage(directory: str | Path):  # type: ignore[no-untyped-def]
     """``trnet.jobs.FirstStage`` for a folder written by :func:`save_first_stage`."""
-    from trnet.jobs import FirstStage
+    from trnet.adapter import FirstStage
 
     directory = Path(directory)
     opts: dict[str, Any] = {}

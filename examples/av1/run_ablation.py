@@ -18,15 +18,19 @@ import json
 from pathlib import Path
 
 import torch
+from trnet.adapters.baseline import BaselineConfig
+from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 
-from trnet import TRNet, jobs
-from trnet.baseline import BaselineConfig
-from trnet.cache import ProposalCache
+from trnet import TRNet
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
-from trnet.train import TrainConfig
+from trnet.evaluation import evaluators as ev
+from trnet.io import weights
+from trnet.io.cache import ProposalCache
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data"
-VARIANTS = jobs.ABLATION_VARIANTS
+VARIANTS = training_jobs.ABLATION_VARIANTS
 
 
 def main() -> None:
@@ -58,19 +62,19 @@ def main() -> None:
         bcfg = BaselineConfig(use_map=map_spec is not None)
         tcfg = TrainConfig(epochs=args.first_epochs, batch_size=args.batch_size)
         if not (run / "first_stage" / "baseline.safetensors").is_file():
-            jobs.train_baseline([scenes[i] for i in train_idx], run, bcfg, tcfg, max_agents=32)
-            jobs.write_weights_info(run, {"adapter": "baseline", "past": 20, "future": 30,
+            training_jobs.train_baseline([scenes[i] for i in train_idx], run, bcfg, tcfg, max_agents=32)
+            weights.write_weights_info(run, {"adapter": "baseline", "past": 20, "future": 30,
                                           "map": "navmap" if map_spec else None,
                                           "data": "av1 (first 2,400 sequences by id)",
                                           "first_epochs": args.first_epochs})
-        first = jobs.baseline_first_stage(run / "first_stage", max_agents=32)
+        first = baseline_first_stage(run / "first_stage", max_agents=32)
         cache_dir = run / "cache"
         if not (cache_dir / "index.json").is_file():
-            jobs.build_cache(first, scenes, cache_dir, meta={"map": map_kind})
+            training_jobs.build_cache(first, scenes, cache_dir, meta={"map": map_kind})
         cache = ProposalCache(cache_dir)
         key = f"baseline_{map_kind}"
         results.setdefault(key, {})
-        results[key]["first_stage"] = jobs.evaluate_cache(None, cache, held_idx)
+        results[key]["first_stage"] = ev.evaluate_cache(None, cache, held_idx)
         results[key]["counts"] = {"train": len(train_idx), "heldout": len(held_idx),
                                   "skips": report.to_dict()}
         results_path.write_text(json.dumps(results, indent=2))
@@ -80,20 +84,20 @@ def main() -> None:
         for name in filter(None, args.variants.split(",")):
             out = run / f"head_{name}"
             if not (out / "trnet" / "trnet.safetensors").is_file():
-                hcfg = jobs.head_config_for(cache, **VARIANTS[name])
-                jobs.train_head(cache, out, hcfg,
+                hcfg = training_jobs.head_config_for(cache, **VARIANTS[name])
+                training_jobs.train_head(cache, out, hcfg,
                                 TrainConfig(epochs=args.head_epochs, batch_size=args.batch_size),
                                 indices=train_idx)
             heads[name] = TRNet.from_pretrained(out / "trnet")
         if not heads:
             continue
         # one pass; paired bootstraps over the held-out targets: is a gap resolved?
-        per_head, results[key]["paired"] = jobs.evaluate_heads(heads, cache, held_idx)
+        per_head, results[key]["paired"] = ev.evaluate_heads(heads, cache, held_idx)
         results[key].update(per_head)
         results_path.write_text(json.dumps(results, indent=2))
         for name in heads:
             print(name, json.dumps(results[key][name]["refined"]))
-        print(jobs.format_paired(results[key]["paired"]))
+        print(ev.format_paired(results[key]["paired"]))
     print(f"wrote {results_path}")
 
 

@@ -24,8 +24,8 @@ from safetensors.torch import load_file, save_file
 from torch import Tensor, nn
 
 from trnet import CallableAdapter, Proposals, SceneContext
+from trnet.adapter import FirstStage
 from trnet.data import collate
-from trnet.jobs import FirstStage
 
 
 @dataclass

@@ -7,7 +7,7 @@ commands it prints, ``--cli`` runs them).
 
 The split is trnet's (the CLI's ``--split``): the first 2,400 of the 2,900 AV1 sequences (id
 order) train and the last 500 are held out, as everywhere in trnet (80/20 for a ``--limit``);
-the head picks its epoch on every 10th training sequence (``jobs.train_head``). Both stages only
+the head picks its epoch on every 10th training sequence (``training_jobs.train_head``). Both stages only
 ever see the training part.
 """
 
@@ -28,17 +28,14 @@ sys.path.insert(0, str(HERE))
 
 import gru_predictor as gp
 
-from trnet import (
-    TRNet,
-    TwoStage,
-    evaluate,
-    format_table,
-    jobs,
-)
-from trnet.cache import ProposalCache
+from trnet import TRNet, TwoStage, evaluate, format_table
+from trnet.data import batch as batching
 from trnet.data import load_scenes, split_scenes
 from trnet.data.sources import AV1_SPLIT
-from trnet.train import TrainConfig
+from trnet.evaluation import evaluators as ev
+from trnet.io.cache import ProposalCache
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig
 
 DATA = HERE.parents[1].parent / "shared" / "data"
 
@@ -74,12 +71,12 @@ def main(argv: list[str] | None = None) -> dict:
 
     # 3. cache its proposals once (the first stage never runs again while the head trains)
     first = gp.load_first_stage(out / "gru")
-    jobs.build_cache(first, train, out / "cache-train", progress=False)
-    jobs.build_cache(first, held, out / "cache-held", progress=False)
+    training_jobs.build_cache(first, train, out / "cache-train", progress=False)
+    training_jobs.build_cache(first, held, out / "cache-held", progress=False)
 
     # 4. fine-tune the head on the cached proposals; the epoch is picked on validation
     cache = ProposalCache(out / "cache-train")
-    head = jobs.train_head(cache, out / "head", model.trnet.config,
+    head = training_jobs.train_head(cache, out / "head", model.trnet.config,
                            TrainConfig(epochs=args.head_epochs, batch_size=32), progress=False,
                            resume=False)
     model.trnet.load_state_dict(head.state_dict())
@@ -88,10 +85,10 @@ def main(argv: list[str] | None = None) -> dict:
     model.save_pretrained(out / "twostage")
     again = TwoStage.from_pretrained(out / "twostage", predictor=gp.GRUPredictor.load(out / "gru"),
                                      adapter=gp.ADAPTER)
-    batches = jobs.scene_batches(held, first.make_batch, 32)
+    batches = batching.scene_batches(held, first.make_batch, 32)
     result = evaluate(again, batches)
     print(format_table(result))
-    cached = jobs.evaluate_cache(again.trnet, ProposalCache(out / "cache-held"))
+    cached = ev.evaluate_cache(again.trnet, ProposalCache(out / "cache-held"))
     for side in ("first_stage", "refined"):
         a, b = result[side]["minFDE"], cached[side]["minFDE"]
         print(f"{side} minFDE6: live {a:.4f}, from the held-out cache {b:.4f}")

@@ -22,8 +22,8 @@ from pathlib import Path
 import torch
 
 from trnet import TRNet, TRNetConfig
-from trnet.cache import write_cache
-from trnet.latency import road_scene
+from trnet.bench.latency import road_scene
+from trnet.io.cache import write_cache
 
 HEADS = {"edges, no budget": {"memory_budget_mb": None},
          "edges, 1024 MiB budget": {"memory_budget_mb": 1024.0},

@@ -4,11 +4,11 @@ concat against per-mode scores, and 1, 2 and 3 refinement stages.
     python examples/heads/run.py --cache CACHE --train 2400 --work runs/heads-hivt --epochs 8
 
 The first ``--train`` scenes of the cache are the training split (every 10th of them is the
-validation split that picks each head's epoch, ``trnet.jobs.carve_validation``), the rest are
+validation split that picks each head's epoch, ``trnet.training.carve_validation``), the rest are
 held out and only reported. Every head trains with the same recipe (``--epochs``, batch 32,
 AdamW 5e-4, cosine) and keeps its best validation epoch. The held-out table has paired
 bootstraps against the first stage and against today's head (``legacy``), and the per-target
-changes (``trnet.jobs.per_target_changes``). ``results.json`` and ``table.md`` go to ``--work``;
+changes (``trnet.evaluation.evaluators.per_target_changes``). ``results.json`` and ``table.md`` go to ``--work``;
 every step resumes where it stopped.
 """
 
@@ -21,11 +21,12 @@ from pathlib import Path
 
 import torch
 
-from trnet import jobs
-from trnet.cache import ProposalCache
+from trnet.evaluation import evaluators as ev
 from trnet.heads import load_head
-from trnet.smartrefine import SmartRefineConfig
-from trnet.train import TrainConfig
+from trnet.heads.smartrefine import SmartRefineConfig
+from trnet.io.cache import ProposalCache
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig
 
 BOTH = {"use_tqsa": True, "use_pia": True}
 VARIANTS: dict[str, dict] = {
@@ -103,11 +104,11 @@ def main() -> None:
             cfg = SmartRefineConfig(feature_dim=i["feature_dim"], num_modes=i["num_modes"],
                                     horizon=i["horizon"])
         else:
-            cfg = jobs.head_config_for(cache, **variant_config(cache, name, args.score_head,
+            cfg = training_jobs.head_config_for(cache, **variant_config(cache, name, args.score_head,
                                                                args.radius, extra))
         if not (out / "trnet" / "trnet.safetensors").is_file():
             t0 = time.time()
-            jobs.train_head(cache, out, cfg, TrainConfig(epochs=args.epochs,
+            training_jobs.train_head(cache, out, cfg, TrainConfig(epochs=args.epochs,
                                                          batch_size=args.batch_size),
                             indices=train, val_indices=val, progress=False,
                             convention=args.convention, k=ks[0])
@@ -123,14 +124,14 @@ def main() -> None:
     # against today's head, and against the one-stage identity head (what a cascade adds)
     pairs = [(base, n) for base in ("legacy", "identity") if base in heads
              for n in heads if n not in ("legacy", base)]
-    per_head, results["paired"] = jobs.evaluate_heads(heads, held_cache, held, args.convention,
+    per_head, results["paired"] = ev.evaluate_heads(heads, held_cache, held, args.convention,
                                                       ks, pairs=pairs)
     results["heads"] = per_head
     results["params"] = {n: sum(p.numel() for p in h.parameters()) for n, h in heads.items()}
     results["heldout_seconds"] = {}  # inference over the held-out scenes, one head at a time
     for name, h in heads.items():
         t0 = time.time()
-        jobs.cache_metrics({name: h}, held_cache, held, args.convention, ks)
+        ev.cache_metrics({name: h}, held_cache, held, args.convention, ks)
         results["heldout_seconds"][name] = time.time() - t0
     work.mkdir(parents=True, exist_ok=True)
     results_path.write_text(json.dumps(results, indent=2) + "\n")

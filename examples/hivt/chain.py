@@ -27,9 +27,12 @@ from trnet.adapters.hivt import HiVTAdapter
 from trnet.adapters.hivt.checkpoint import load_safetensors
 from trnet.adapters.hivt.first_stage import make_batcher
 
-from trnet import TRNet, jobs
-from trnet.cache import ProposalCache
-from trnet.train import TrainConfig
+import trnet
+from trnet import TRNet
+from trnet.evaluation import evaluators as ev
+from trnet.io.cache import ProposalCache
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -62,18 +65,18 @@ def main() -> None:
         cache_dir = out / "cache"
         if not (cache_dir / "index.json").is_file():
             hivt = load_safetensors(Path(args.run) / "epochs" / f"{key}.safetensors").eval()
-            first = jobs.FirstStage(hivt, HiVTAdapter(), make_batcher(20, 30))
-            jobs.build_cache(first, ordered, cache_dir, meta={"first_stage": f"hivt-64 {key}"},
+            first = trnet.FirstStage(hivt, HiVTAdapter(), make_batcher(20, 30))
+            training_jobs.build_cache(first, ordered, cache_dir, meta={"first_stage": f"hivt-64 {key}"},
                              progress=False)
         cache = ProposalCache(cache_dir)
         if not (out / "head" / "trnet" / "trnet.safetensors").is_file():
-            jobs.train_head(cache, out / "head", jobs.head_config_for(cache, **jobs.ABLATION_VARIANTS["both"]),
+            training_jobs.train_head(cache, out / "head", training_jobs.head_config_for(cache, **training_jobs.ABLATION_VARIANTS["both"]),
                             TrainConfig(epochs=args.head_epochs, batch_size=32), indices=fit_idx,
                             val_indices=val_idx, progress=False)
         head = TRNet.from_pretrained(out / "head" / "trnet")
-        heldout = jobs.evaluate_heads({"both": head}, cache, held_idx, pairs=())[0]["both"]
-        fs_fit = jobs.evaluate_cache(None, cache, fit_idx[::11][:200], paired=False)
-        fs_val = jobs.evaluate_cache(None, cache, val_idx, paired=False)
+        heldout = ev.evaluate_heads({"both": head}, cache, held_idx, pairs=())[0]["both"]
+        fs_fit = ev.evaluate_cache(None, cache, fit_idx[::11][:200], paired=False)
+        fs_val = ev.evaluate_cache(None, cache, val_idx, paired=False)
         sel = json.loads((out / "head" / "trnet" / "selection.json").read_text())
         results[key] = {"epoch": e, "heldout": heldout,
                         "first_stage_fit200_minFDE": fs_fit["first_stage"]["minFDE"],

@@ -26,14 +26,17 @@ import torch
 from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
 from trnet.adapters.hivt.first_stage import load_first_stage, make_batcher, save_first_stage
 
-from trnet import TRNet, jobs
-from trnet.cache import ProposalCache
+from trnet import TRNet
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
-from trnet.train import TrainConfig, epoch_indices, fit
+from trnet.evaluation import evaluators as ev
+from trnet.io import weights
+from trnet.io.cache import ProposalCache
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig, epoch_indices, fit
 
 HERE = Path(__file__).resolve().parent
 DATA = HERE.parents[1].parent / "shared" / "data"
-VARIANTS = jobs.ABLATION_VARIANTS
+VARIANTS = training_jobs.ABLATION_VARIANTS
 
 
 def train_hivt(train, out: Path, epochs: int, batch_size: int,  # type: ignore
@@ -121,15 +124,15 @@ def main() -> None:
                             + (f", starting from {args.init}" if args.init else ""))
                            + ("" if lanes else ", without lanes"),
             "head_epochs": args.head_epochs}
-    jobs.write_weights_info(work, info)
+    weights.write_weights_info(work, info)
     first = load_first_stage(work / "first_stage")
     if not (work / "cache" / "index.json").is_file():
-        jobs.build_cache(first, scenes, work / "cache", meta={"first_stage": "hivt-64"},
+        training_jobs.build_cache(first, scenes, work / "cache", meta={"first_stage": "hivt-64"},
                          progress=False)
     cache = ProposalCache(work / "cache")
     results_path = work / "results.json"
     results = json.loads(results_path.read_text()) if results_path.is_file() else {}
-    results["first_stage"] = jobs.evaluate_cache(None, cache, ho)
+    results["first_stage"] = ev.evaluate_cache(None, cache, ho)
     results["counts"] = {"train": len(tr), "heldout": len(ho),
                          "hivt_epochs": None if args.first_stage else args.epochs}
     results_path.write_text(json.dumps(results, indent=2))
@@ -138,24 +141,24 @@ def main() -> None:
     for name in filter(None, args.variants.split(",")):
         out = work / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
-            jobs.train_head(cache, out, jobs.head_config_for(cache, **VARIANTS[name]),
+            training_jobs.train_head(cache, out, training_jobs.head_config_for(cache, **VARIANTS[name]),
                             TrainConfig(epochs=args.head_epochs, batch_size=args.head_batch_size),
                             indices=tr)
         heads[name] = TRNet.from_pretrained(out / "trnet")
     if heads:  # one pass; paired bootstraps over the held-out targets: is a gap resolved?
-        per_head, results["paired"] = jobs.evaluate_heads(heads, cache, ho)
+        per_head, results["paired"] = ev.evaluate_heads(heads, cache, ho)
         results.update(per_head)
         results_path.write_text(json.dumps(results, indent=2))
         for name in heads:
             print(name)
-            print(jobs.format_table(results[name]))
-        print(jobs.format_paired(results["paired"]))
+            print(ev.format_table(results[name]))
+        print(ev.format_paired(results["paired"]))
     if args.publish:
         dest = HERE / "weights"
         dest.mkdir(exist_ok=True)
         shutil.copytree(work / "first_stage", dest / "first_stage", dirs_exist_ok=True)
         shutil.copytree(work / "head_both" / "trnet", dest / "trnet", dirs_exist_ok=True)
-        jobs.write_weights_info(dest, info)
+        weights.write_weights_info(dest, info)
         print(f"published to {dest}")
 
 

@@ -33,9 +33,14 @@ from trnet.adapters.hivt import HiVTAdapter, save_first_stage
 from trnet.adapters.hivt.checkpoint import load_safetensors
 from trnet.adapters.hivt.first_stage import make_batcher
 
-from trnet import TRNet, jobs
-from trnet.cache import ProposalCache, write_cache
-from trnet.train import TrainConfig
+import trnet
+from trnet import TRNet
+from trnet.data import batch as batching
+from trnet.evaluation import evaluators as ev
+from trnet.io import weights
+from trnet.io.cache import ProposalCache, write_cache
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
@@ -46,9 +51,9 @@ from train_long import DATA, chain_order
 
 def proposals(model, scenes, indices):  # type: ignore[no-untyped-def]
     """``(proposals, scene, future, future_mask, ids)`` batches of ``model`` on ``indices``."""
-    first = jobs.FirstStage(model.eval(), HiVTAdapter(), make_batcher(20, 30))
+    first = trnet.FirstStage(model.eval(), HiVTAdapter(), make_batcher(20, 30))
     with torch.no_grad():
-        for batch in jobs.scene_batches(scenes, first.make_batch, 32, indices):
+        for batch in batching.scene_batches(scenes, first.make_batch, 32, indices):
             p, s = first.adapter(first.predictor, batch)
             fut, fm = first.adapter.targets(batch)
             yield p, s, fut, fm, list(batch.scene_ids)
@@ -123,13 +128,13 @@ def main() -> None:
         extra = {k: json.loads(v) for k, _, v in (o.partition("=") for o in args.head_option)}
         cfg = variant_config(cache, args.variant, "concat", 20.0, extra)
         if not (out / "trnet" / "trnet.safetensors").is_file():
-            jobs.train_head(cache, out, jobs.head_config_for(cache, **cfg),
+            training_jobs.train_head(cache, out, training_jobs.head_config_for(cache, **cfg),
                             TrainConfig(epochs=args.head_epochs, batch_size=32),
                             indices=fit_idx, val_indices=val_idx, progress=False)
         heads[name] = TRNet.from_pretrained(out / "trnet")
         sel = json.loads((out / "trnet" / "selection.json").read_text())
         best = next(c for c in sel["curve"] if c["epoch"] == sel["kept_epoch"])
-        held_r = jobs.evaluate_heads({name: heads[name]}, cache, held_idx, pairs=())[0][name]
+        held_r = ev.evaluate_heads({name: heads[name]}, cache, held_idx, pairs=())[0][name]
         results[name] = {"val_minFDE": best["val_minFDE"], "val_MR": best["val_MR"],
                          "val_first_stage_minFDE": best["val_first_stage_minFDE"],
                          "kept_epoch": sel["kept_epoch"], "heldout": held_r}
@@ -175,7 +180,7 @@ def publish(dest: Path, final, head_dir: Path, args, keep: str, heldout: dict) -
         shutil.rmtree(dest)
     save_first_stage(final, dest / "first_stage")
     shutil.copytree(head_dir, dest / "trnet")
-    jobs.write_weights_info(dest, {
+    weights.write_weights_info(dest, {
         "adapter": "hivt", "past": 20, "future": 30, "map": "navmap",
         "data": "Argoverse 1, the first 2,400 of ../shared/data/av1 (natural id order): 2,200 "
                 "fitted, 200 validation (every 12th); CC BY-NC-SA 4.0; navigation map CC BY-NC "

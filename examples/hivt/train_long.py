@@ -50,10 +50,10 @@ from trnet.adapters.hivt.first_stage import make_batcher
 from trnet.adapters.hivt.graph import rotation_matrices
 from trnet.adapters.hivt.loss import hivt_training_loss
 
-from trnet.checkpoint import atomic_write_text
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
-from trnet.metrics import ForecastMetrics
-from trnet.train import (
+from trnet.evaluation.metrics import ForecastMetrics
+from trnet.io.checkpoint import atomic_write_text
+from trnet.training.loop import (
     STATE_NAME,
     TrainConfig,
     cosine_schedule,

@@ -21,10 +21,11 @@ from pathlib import Path
 
 import torch
 
+from trnet.adapter import load_first_stage
+from trnet.training import jobs as training_jobs
+
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from run import DATA, FUTURE, PAST, RATE_HZ, WEIGHTS, cap, every, read_nuscenes, split_by_scene
-
-from trnet import jobs
 
 
 def main() -> None:
@@ -44,10 +45,10 @@ def main() -> None:
     train_all, held_all = split_by_scene(windows, args.train_fraction)
     parts = {"cache_train": cap(every(train_all, args.cache_stride), args.max_windows),
              "cache_heldout": cap(every(held_all, args.heldout_stride), args.max_windows)}
-    first = jobs.load_first_stage("pgp", Path(args.weights) / "first_stage")
+    first = load_first_stage("pgp", Path(args.weights) / "first_stage")
     for name, part in parts.items():
         if not (work / name / "index.json").is_file():
-            jobs.build_cache(first, part, work / name, batch_size=8,
+            training_jobs.build_cache(first, part, work / name, batch_size=8,
                              meta={"split": name.split("_")[1]})
     summary = {name: {"windows": len(p), "targets": sum(len(w.target_indices) for w in p)}
                for name, p in parts.items()}

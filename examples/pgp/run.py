@@ -10,7 +10,7 @@
 2. Split by scene: the first 80% of the scenes in id order train (8), the rest are held out (2).
 3. Train the PGP port (:class:`trnet.adapters.pgp.PGP`) on the target vehicles of the training
    windows with PGP's own loss (:mod:`trnet.adapters.pgp.loss`).
-4. Cache its frozen proposals (``trnet.jobs.build_cache`` through the PGP ``FirstStage``, loaded
+4. Cache its frozen proposals (``trnet.training.build_cache`` through the PGP ``FirstStage``, loaded
    back from the saved weights exactly as ``trnet eval --adapter pgp`` loads them).
 5. Train a TRNet head on the cached training windows.
 6. Evaluate first stage vs refined on the held-out windows with the nuScenes convention at k=10
@@ -52,13 +52,16 @@ from trnet.adapters.pgp import (
 )
 from trnet.adapters.pgp.loss import PGPLoss
 
-from trnet import jobs
-from trnet.cache import ProposalCache
-from trnet.checkpoint import atomic_write_text
+from trnet.adapter import load_first_stage as load_named
 from trnet.data.scene import Scene
 from trnet.data.sources import load_scenes, split_key, split_scenes
-from trnet.model import TRNet
-from trnet.train import TrainConfig, epoch_indices, fit
+from trnet.evaluation import evaluators as ev
+from trnet.io import weights
+from trnet.io.cache import ProposalCache
+from trnet.io.checkpoint import atomic_write_text
+from trnet.model.trnet import TRNet
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig, epoch_indices, fit
 
 REPO = Path(__file__).resolve().parents[2]
 DATA = REPO.parent / "shared" / "data" / "scenarionet"
@@ -277,9 +280,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     # 4. caches, through the saved first stage as trnet eval loads it
     t = time.time()
     first = load_first_stage(work / "first_stage")
-    jobs.build_cache(first, cache_windows, work / "cache_train", batch_size=8,
+    training_jobs.build_cache(first, cache_windows, work / "cache_train", batch_size=8,
                      meta={"split": "train"}, progress=not args.quiet)
-    jobs.build_cache(first, held_windows, work / "cache_heldout", batch_size=8,
+    training_jobs.build_cache(first, held_windows, work / "cache_heldout", batch_size=8,
                      meta={"split": "heldout"}, progress=not args.quiet)
     train_cache = ProposalCache(work / "cache_train")
     held_cache = ProposalCache(work / "cache_heldout")
@@ -287,8 +290,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
 
     # 5. the TRNet head
     t = time.time()
-    hcfg = jobs.head_config_for(train_cache, max_tube_points=args.max_tube_points)
-    head = jobs.train_head(train_cache, work / "head", hcfg,
+    hcfg = training_jobs.head_config_for(train_cache, max_tube_points=args.max_tube_points)
+    head = training_jobs.train_head(train_cache, work / "head", hcfg,
                            TrainConfig(epochs=args.head_epochs, batch_size=args.head_batch_size,
                                        lr=args.head_lr, seed=args.seed),
                            progress=not args.quiet, resume=False)
@@ -297,8 +300,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
     # 6. evaluation and the weights folder
     t = time.time()
     results: dict[str, Any] = {
-        "heldout": jobs.evaluate_cache(head, held_cache, convention="nuscenes", ks=KS),
-        "train": jobs.evaluate_cache(head, train_cache, convention="nuscenes", ks=KS)}
+        "heldout": ev.evaluate_cache(head, held_cache, convention="nuscenes", ks=KS),
+        "train": ev.evaluate_cache(head, train_cache, convention="nuscenes", ks=KS)}
     write_weights(wout, model, head, options, args, counts)
     if not args.no_cli_windows:
         cli_windows, _ = read_nuscenes(args.data, args.limit_files, CLI_PAST, CLI_FUTURE)
@@ -306,8 +309,8 @@ def main(argv: Sequence[str] | None = None) -> dict:
         cli_windows = cap([w for w in cli_windows if split_key(w) in held_names],
                           args.max_windows)
         counts["heldout_cli_windows"] = len(cli_windows)
-        back = jobs.load_first_stage("pgp", wout / "first_stage")
-        results["heldout_cli_windows"] = jobs.evaluate_two_stage(
+        back = load_named("pgp", wout / "first_stage")
+        results["heldout_cli_windows"] = ev.evaluate_two_stage(
             back, TRNet.from_pretrained(wout / "trnet"), cli_windows, convention="nuscenes",
             ks=KS, progress=False)
     times["eval"] = time.time() - t
@@ -321,7 +324,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     atomic_write_text(path, json.dumps(out, indent=2) + "\n")
     for name in ("heldout", "heldout_cli_windows", "train"):
         if name in results:
-            print(f"\n== {name} ==\n{jobs.format_table(results[name])}")
+            print(f"\n== {name} ==\n{ev.format_table(results[name])}")
     print(f"\ntimings (s): {json.dumps({k: round(v, 1) for k, v in times.items()})}")
     print(f"wrote {path} and {wout}")
     return out
@@ -335,7 +338,7 @@ def write_weights(wout: Path, model: PGP, head: TRNet, options: dict,
         shutil.rmtree(wout / sub, ignore_errors=True)
     save_first_stage(model, wout / "first_stage", **options)
     head.save_pretrained(wout / "trnet")
-    jobs.write_weights_info(wout, {
+    weights.write_weights_info(wout, {
         "adapter": "pgp", "past": CLI_PAST, "future": CLI_FUTURE, "map": None,
         "data": "ScenarioNet nuScenes v1.0-mini, training scenes "
                 + ", ".join(counts["train_scenes"]),

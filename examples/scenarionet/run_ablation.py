@@ -16,15 +16,19 @@ import json
 from pathlib import Path
 
 import torch
+from trnet.adapters.baseline import BaselineConfig
+from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 
-from trnet import TRNet, jobs
-from trnet.baseline import BaselineConfig
-from trnet.cache import ProposalCache
+from trnet import TRNet
 from trnet.data.sources import load_scenes, split_key, split_scenes
-from trnet.train import TrainConfig
+from trnet.evaluation import evaluators as ev
+from trnet.io import weights
+from trnet.io.cache import ProposalCache
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig
 
 DATA = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "scenarionet"
-VARIANTS = jobs.ABLATION_VARIANTS
+VARIANTS = training_jobs.ABLATION_VARIANTS
 PAST, FUTURE = 5, 12
 
 
@@ -52,29 +56,29 @@ def main() -> None:
     bcfg = BaselineConfig(past=PAST, horizon=FUTURE, radius=60.0)
     run = work / "first"
     if not (run / "first_stage" / "baseline.safetensors").is_file():
-        jobs.train_baseline(train, run, bcfg, TrainConfig(epochs=args.first_epochs,
+        training_jobs.train_baseline(train, run, bcfg, TrainConfig(epochs=args.first_epochs,
                                                           batch_size=args.batch_size),
                             max_agents=48)
-        jobs.write_weights_info(run, {"adapter": "baseline", "past": PAST, "future": FUTURE,
+        weights.write_weights_info(run, {"adapter": "baseline", "past": PAST, "future": FUTURE,
                                       "map": None, "data": "scenarionet 2 Hz windows, train split",
                                       "first_epochs": args.first_epochs})
-    first = jobs.baseline_first_stage(run / "first_stage", max_agents=48)
+    first = baseline_first_stage(run / "first_stage", max_agents=48)
     if not (run / "cache" / "index.json").is_file():
-        jobs.build_cache(first, scenes, run / "cache")
+        training_jobs.build_cache(first, scenes, run / "cache")
     cache = ProposalCache(run / "cache")
     results = {"counts": counts, "skips": report.to_dict()}
     for conv, ks in (("argoverse", (6, 1)), ("nuscenes", (5, 10))):
-        results[f"first_stage_{conv}"] = jobs.evaluate_cache(None, cache, ho, conv, ks)
+        results[f"first_stage_{conv}"] = ev.evaluate_cache(None, cache, ho, conv, ks)
     for name, opts in VARIANTS.items():
         out = run / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
-            jobs.train_head(cache, out, jobs.head_config_for(cache, max_tube_points=64, **opts),
+            training_jobs.train_head(cache, out, training_jobs.head_config_for(cache, max_tube_points=64, **opts),
                             TrainConfig(epochs=args.head_epochs, batch_size=args.batch_size),
                             indices=tr)
         head = TRNet.from_pretrained(out / "trnet")
         for conv, ks in (("argoverse", (6, 1)), ("nuscenes", (5, 10))):
-            results[f"{name}_{conv}"] = jobs.evaluate_cache(head, cache, ho, conv, ks)
-        print(name, jobs.format_table(results[f"{name}_argoverse"]))
+            results[f"{name}_{conv}"] = ev.evaluate_cache(head, cache, ho, conv, ks)
+        print(name, ev.format_table(results[f"{name}_argoverse"]))
     (work / "results.json").write_text(json.dumps(results, indent=2))
     print(f"wrote {work / 'results.json'}")
 

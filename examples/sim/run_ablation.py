@@ -23,12 +23,16 @@ import shutil
 from pathlib import Path
 
 import torch
+from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 
-from trnet import TRNet, demo, jobs
-from trnet.cache import ProposalCache
-from trnet.train import TrainConfig
+from trnet import TRNet
+from trnet.cli import demo
+from trnet.evaluation import evaluators as ev
+from trnet.io.cache import ProposalCache
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig
 
-VARIANTS = jobs.ABLATION_VARIANTS
+VARIANTS = training_jobs.ABLATION_VARIANTS
 
 
 def main() -> None:
@@ -45,23 +49,23 @@ def main() -> None:
     if not (weights / "trnet" / "trnet.safetensors").is_file():
         demo.train_demo(train, held, work, epochs=args.epochs, progress=False)
     oof = ProposalCache(work / "oof" / "cache")
-    first = jobs.baseline_first_stage(weights / "first_stage", max_agents=demo.MAX_AGENTS)
+    first = baseline_first_stage(weights / "first_stage", max_agents=demo.MAX_AGENTS)
     if not (work / "heldout_cache" / "index.json").is_file():
-        jobs.build_cache(first, held, work / "heldout_cache", progress=False)
+        training_jobs.build_cache(first, held, work / "heldout_cache", progress=False)
     cache = ProposalCache(work / "heldout_cache")
     results = {"counts": {"train_scenes": len(train), "heldout_scenes": len(held),
                           "head_train_samples": len(oof)},
-               "first_stage": jobs.evaluate_cache(None, cache)}
+               "first_stage": ev.evaluate_cache(None, cache)}
     for name in VARIANTS:
         out = weights if name == "both" else work / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
-            jobs.train_head(oof, out, jobs.head_config_for(oof, **demo.HEAD_OPTIONS,
+            training_jobs.train_head(oof, out, training_jobs.head_config_for(oof, **demo.HEAD_OPTIONS,
                                                            **VARIANTS[name]),
                             TrainConfig(epochs=args.epochs or demo.HEAD_EPOCHS, batch_size=32),
                             progress=False, resume=True)
-        results[name] = jobs.evaluate_cache(TRNet.from_pretrained(out / "trnet"), cache)
+        results[name] = ev.evaluate_cache(TRNet.from_pretrained(out / "trnet"), cache)
         print(name)
-        print(jobs.format_table(results[name]))
+        print(ev.format_table(results[name]))
     (work / "results.json").write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {work / 'results.json'}")
     if args.publish:

@@ -12,7 +12,8 @@ only the small batch-frame values are cast to float32; ``offsets`` stay float64.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 import torch
@@ -311,3 +312,15 @@ def ground_truth(batch: Batch, targets_only: bool = False) -> tuple[Tensor, Tens
     if targets_only:
         mask = mask & batch.target_mask[:, :, None]
     return batch.future, mask
+
+
+def chunks(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
+    for k in range(0, len(items), size):
+        yield items[k:k + size]
+
+
+def scene_batches(scenes: Sequence[Scene], make_batch: Callable[[Sequence[Scene]], Any],
+                  batch_size: int, indices: Sequence[int] | None = None) -> Iterator[Any]:
+    idx = list(range(len(scenes))) if indices is None else list(indices)
+    for part in chunks(idx, batch_size):
+        yield make_batch([scenes[i] for i in part])

@@ -51,10 +51,10 @@ from pathlib import Path
 import numpy as np
 import safetensors.numpy as stn
 
-from trnet import tensorfile
-from trnet.atomic import atomic_write_bytes
 from trnet.data.scene import Scene, SkipReport
 from trnet.errors import DataError, reading
+from trnet.io import tensorfile
+from trnet.io.atomic import atomic_write_bytes
 
 FORMAT = "trnet-compact-scenes"
 VERSION = 2

@@ -53,11 +53,11 @@ import numpy as np
 import safetensors.numpy as stn
 from safetensors import SafetensorError
 
-from trnet import shards as sh
-from trnet import tensorfile
-from trnet.atomic import atomic_write_bytes, atomic_write_text, building_dir
 from trnet.data.scene import Scene, SkipReport
 from trnet.errors import DataError
+from trnet.io import shards as sh
+from trnet.io import tensorfile
+from trnet.io.atomic import atomic_write_bytes, atomic_write_text, building_dir
 
 FORMAT = "trnet-scenes"
 VERSION = 2

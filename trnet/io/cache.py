@@ -37,11 +37,11 @@ import torch
 from safetensors import SafetensorError, safe_open
 from torch import Tensor
 
-from trnet import shards as sh
-from trnet.atomic import atomic_write_text, building_dir
-from trnet.checkpoint import save_tensors
 from trnet.errors import DataError
-from trnet.provenance import cache_provenance
+from trnet.io import shards as sh
+from trnet.io.atomic import atomic_write_text, building_dir
+from trnet.io.checkpoint import save_tensors
+from trnet.io.provenance import cache_provenance
 from trnet.types import Proposals, SceneContext
 
 INDEX = "index.json"

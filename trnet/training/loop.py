@@ -28,9 +28,9 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
-from trnet.atomic import atomic_write_text
-from trnet.checkpoint import load_strict, load_tensors, read_metadata, save_tensors
 from trnet.errors import ResumeError
+from trnet.io.atomic import atomic_write_text
+from trnet.io.checkpoint import load_strict, load_tensors, read_metadata, save_tensors
 from trnet.progress import step_bar
 
 STATE_NAME = "train_state.safetensors"

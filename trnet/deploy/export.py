@@ -20,13 +20,15 @@ the caps are fixed by the head. ``docs/deploy.md`` describes the inputs and outp
 from __future__ import annotations
 
 import dataclasses
+import math
 from pathlib import Path
 from typing import Any
 
 import torch
 from torch import Tensor, nn
 
-from trnet.model import TRNet, rotation, to_scene, zero_padding
+from trnet.model.frames import rotation, to_scene
+from trnet.model.trnet import TRNet, zero_padding
 from trnet.types import Proposals, SceneContext
 
 INPUT_NAMES = ("trajectories", "scores", "features", "origins", "headings", "agent_mask",
@@ -194,21 +196,37 @@ def graph_inputs(p: Proposals, scene: SceneContext | None = None, targets: str =
     return (*head, *target_indices(p.target_mask, p.agent_mask), *tail)
 
 
+def _random_batch(B: int, N: int, L: int, M: int, F: int, D: int, num_types: int, seed: int
+                  ) -> tuple[Proposals, SceneContext]:
+    """Agents within 20 m of the origin driving up to 15 m/s along curving modes, and ``L``
+    random map points within 30 m: inputs that exercise every branch of the graph."""
+    g = torch.Generator().manual_seed(seed)
+    origins = (torch.rand(B, N, 2, generator=g) - 0.5) * 40.0
+    headings = (torch.rand(B, N, generator=g) * 2 - 1) * math.pi
+    speed = torch.rand(B, N, 1, 1, generator=g) * 1.5  # metres per 0.1 s step
+    turn = (torch.rand(B, N, M, 1, generator=g) - 0.5) * 0.06
+    ang = headings[..., None, None] + turn * torch.arange(1, F + 1).float()
+    traj = origins[:, :, None, None] + (torch.stack([ang.cos(), ang.sin()], -1)
+                                        * speed[..., None]).cumsum(3)
+    scores = torch.softmax(torch.randn(B, N, M, generator=g), -1)
+    p = Proposals(traj, scores, torch.randn(B, N, M, D, generator=g), origins, headings)
+    pts = (torch.rand(B, L, 2, generator=g) - 0.5) * 60.0
+    s = SceneContext(pts, torch.randint(0, 5, (B, L), generator=g) % num_types,
+                     torch.ones(B, L, dtype=torch.bool))
+    return p, s
+
+
 def example_inputs(head: TRNet | DeployableHead, B: int = 2, N: int = 5, L: int = 64,
                    seed: int = 0, targets: str | None = None, T: int | None = None
                    ) -> tuple[Tensor, ...]:
     """Random inputs of the head's sizes (for tracing; none of the sizes may be 0 or 1), for
     ``targets`` (default: the module's, or ``"index"``); the index form lists ``T`` targets
     (default ``N - 2``, at least 2: a size distinct from ``N``)."""
-    from trnet.bench import av_like_proposals, random_scene
-
     if targets is None:
         targets = head.targets if isinstance(head, DeployableHead) else "index"
     cfg = head.config
-    p = av_like_proposals(B, N, cfg.num_modes, cfg.horizon, cfg.feature_dim, seed=seed,
-                          extent=40.0)
-    s = random_scene(B, L, seed=seed + 1, extent=60.0)
-    s = SceneContext(s.points, s.point_types % cfg.num_point_types, s.point_mask)
+    p, s = _random_batch(B, N, L, cfg.num_modes, cfg.horizon, cfg.feature_dim,
+                         cfg.num_point_types, seed)
     if targets == "index":
         T = max(2, N - 2) if T is None else T
         g = torch.Generator().manual_seed(seed + 2)

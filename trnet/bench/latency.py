@@ -91,7 +91,8 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
         log=print) -> dict:
     """The latency table (see the module docstring); returns it as a dict."""
     from trnet import TRNet, TRNetConfig
-    from trnet.export import (
+    from trnet.bench.neighbours import neighbour_sizes, summarise
+    from trnet.deploy.export import (
         PRESETS,
         DeployableHead,
         OnnxHead,
@@ -102,7 +103,6 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
         load_compiled,
         load_program,
     )
-    from trnet.neighbour_stats import neighbour_sizes, summarise
 
     torch.set_num_threads(1)
     torch.manual_seed(0)

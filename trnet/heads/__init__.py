@@ -9,9 +9,9 @@ from typing import Any
 
 from torch import nn
 
-from trnet.checkpoint import CONFIG_NAME
 from trnet.config import TRNetConfig
-from trnet.model import TRNet
+from trnet.io.checkpoint import CONFIG_NAME
+from trnet.model.trnet import TRNet
 
 
 def build_head(config: Any) -> nn.Module:
@@ -19,7 +19,7 @@ def build_head(config: Any) -> nn.Module:
     if isinstance(config, TRNetConfig):
         return TRNet(config)
     try:
-        from trnet.smartrefine import SmartRefine, SmartRefineConfig
+        from trnet.heads.smartrefine import SmartRefine, SmartRefineConfig
     except ImportError:  # pragma: no cover - shipped with trnet
         SmartRefine = SmartRefineConfig = None  # type: ignore[assignment,misc]
     if SmartRefineConfig is not None and isinstance(config, SmartRefineConfig):
@@ -33,6 +33,6 @@ def load_head(directory: str | Path) -> nn.Module:
     directory = Path(directory)
     if (directory / CONFIG_NAME).is_file():
         return TRNet.from_pretrained(directory)
-    from trnet.smartrefine import SmartRefine
+    from trnet.heads.smartrefine import SmartRefine
 
     return SmartRefine.from_pretrained(directory)

@@ -15,8 +15,8 @@ import re
 from pathlib import Path
 from typing import Any
 
-from trnet.atomic import sha256_file
 from trnet.errors import DataError
+from trnet.io.atomic import sha256_file
 
 SHARD_RE = re.compile(r"shard-\d{5}\.safetensors")
 

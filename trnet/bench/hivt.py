@@ -8,10 +8,11 @@ import time
 from collections.abc import Callable
 
 import torch
+
 from trnet.adapters.hivt.adapter import HiVTAdapter
 from trnet.adapters.hivt.builder import build_from_batch
 from trnet.adapters.hivt.model import HiVT
-from trnet.adapters.hivt.synthetic import av1_sized_scenes
+from trnet.bench.synthetic import av1_sized_scenes
 
 
 def _best_interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, float]:
@@ -31,7 +32,7 @@ def _best_interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict
 @torch.no_grad()
 def run(batch_size: int = 32, repeat: int = 3, log=print) -> dict:  # type: ignore[no-untyped-def]
     from trnet.data.batch import collate
-    from trnet.model import TRNet
+    from trnet.model.trnet import TRNet
 
     torch.manual_seed(0)
     hivt = HiVT().eval()

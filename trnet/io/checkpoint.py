@@ -30,11 +30,11 @@ import torch
 from safetensors import SafetensorError, safe_open
 from torch import nn
 
-from trnet import tensorfile
 from trnet._version import __version__
-from trnet.atomic import atomic_write, atomic_write_bytes, atomic_write_text
 from trnet.config import TRNetConfig
 from trnet.errors import CheckpointError
+from trnet.io import tensorfile
+from trnet.io.atomic import atomic_write, atomic_write_bytes, atomic_write_text
 
 WEIGHTS_NAME = "trnet.safetensors"
 CONFIG_NAME = "trnet_config.json"

@@ -3,10 +3,14 @@ gaps in the tracks, road polylines, in any frame."""
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+import torch
 
 from trnet.data.scene import Scene
 from trnet.point_types import CROSSWALK, ROAD_CENTERLINE
+from trnet.types import Proposals, SceneContext
 
 
 def synthetic_scene(seed: int = 0, n_agents: int = 8, steps: int = 50, current: int = 19,
@@ -85,3 +89,26 @@ def av1_sized_scenes(batch: int = 32, seed: int = 0, spread: int = 0) -> list[Sc
     return [synthetic_scene(seed + b, n_agents=38 - spread + (7 * b) % (2 * spread + 1),
                             n_roads=16, road_points=(38, 38), extent=48.0, scene_id=str(b))
             for b in range(batch)]
+
+
+def av_like_proposals(B: int, N: int, M: int, F: int, D: int = 128, seed: int = 0,
+                      extent: float = 100.0) -> Proposals:
+    """Agents spread over ``extent`` metres, speeds up to 15 m/s at 10 Hz, curving modes."""
+    g = torch.Generator().manual_seed(seed)
+    origins = (torch.rand(B, N, 2, generator=g) - 0.5) * extent
+    headings = (torch.rand(B, N, generator=g) * 2 - 1) * math.pi
+    speed = torch.rand(B, N, 1, 1, generator=g) * 1.5  # metres per 0.1 s step
+    turn = (torch.rand(B, N, M, 1, generator=g) - 0.5) * 0.06
+    t = torch.arange(1, F + 1).float()
+    ang = headings[..., None, None] + turn * t
+    step = torch.stack([ang.cos(), ang.sin()], -1) * speed[..., None]
+    traj = origins[:, :, None, None] + step.cumsum(3)
+    scores = torch.softmax(torch.randn(B, N, M, generator=g), -1)
+    return Proposals(traj, scores, torch.randn(B, N, M, D, generator=g), origins, headings)
+
+
+def random_scene(B: int, L: int, seed: int = 1, extent: float = 200.0) -> SceneContext:
+    g = torch.Generator().manual_seed(seed)
+    pts = (torch.rand(B, L, 2, generator=g) - 0.5) * extent
+    return SceneContext(pts, torch.randint(0, 5, (B, L), generator=g),
+                        torch.ones(B, L, dtype=torch.bool))

@@ -4,75 +4,14 @@ measured in the same run. Not a test: numbers go to ``docs/results.md``."""
 from __future__ import annotations
 
 import json
-import math
 import time
-from collections.abc import Callable
 from pathlib import Path
 
 import torch
 
-from trnet.ops import tube_mask
-from trnet.types import Proposals, SceneContext
-
-
-# --------------------------------------------------------------------------------------------
-# Measurement helpers
-# --------------------------------------------------------------------------------------------
-def _rss_kib(field: str) -> int:
-    for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith(field + ":"):
-            return int(line.split()[1])
-    return -1
-
-
-def peak_extra_memory(fn: Callable[[], object]) -> tuple[object, float]:
-    """Run ``fn`` and return (result, peak extra resident memory in MiB) on Linux: resets the
-    process's peak RSS (``/proc/self/clear_refs``), then reads ``VmHWM - VmRSS(before)``."""
-    try:
-        Path("/proc/self/clear_refs").write_text("5")
-        before = _rss_kib("VmRSS")
-        out = fn()
-        peak = _rss_kib("VmHWM")
-        return out, max(0.0, (peak - before) / 1024)
-    except OSError:
-        return fn(), float("nan")
-
-
-def timeit(fn: Callable[[], object], repeat: int = 3, min_time: float = 0.0) -> float:
-    """Best-of-``repeat`` wall time in seconds (one warm-up call first)."""
-    fn()
-    best = math.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fn()
-        best = min(best, time.perf_counter() - t0)
-    return best
-
-
-# --------------------------------------------------------------------------------------------
-# Inputs
-# --------------------------------------------------------------------------------------------
-def av_like_proposals(B: int, N: int, M: int, F: int, D: int = 128, seed: int = 0,
-                      extent: float = 100.0) -> Proposals:
-    """Agents spread over ``extent`` metres, speeds up to 15 m/s at 10 Hz, curving modes."""
-    g = torch.Generator().manual_seed(seed)
-    origins = (torch.rand(B, N, 2, generator=g) - 0.5) * extent
-    headings = (torch.rand(B, N, generator=g) * 2 - 1) * math.pi
-    speed = torch.rand(B, N, 1, 1, generator=g) * 1.5  # metres per 0.1 s step
-    turn = (torch.rand(B, N, M, 1, generator=g) - 0.5) * 0.06
-    t = torch.arange(1, F + 1).float()
-    ang = headings[..., None, None] + turn * t
-    step = torch.stack([ang.cos(), ang.sin()], -1) * speed[..., None]
-    traj = origins[:, :, None, None] + step.cumsum(3)
-    scores = torch.softmax(torch.randn(B, N, M, generator=g), -1)
-    return Proposals(traj, scores, torch.randn(B, N, M, D, generator=g), origins, headings)
-
-
-def random_scene(B: int, L: int, seed: int = 1, extent: float = 200.0) -> SceneContext:
-    g = torch.Generator().manual_seed(seed)
-    pts = (torch.rand(B, L, 2, generator=g) - 0.5) * extent
-    return SceneContext(pts, torch.randint(0, 5, (B, L), generator=g),
-                        torch.ones(B, L, dtype=torch.bool))
+from trnet.bench.synthetic import av_like_proposals, random_scene
+from trnet.bench.timing import peak_extra_memory, timeit
+from trnet.model.masks import tube_mask
 
 
 def naive_tube_loop(traj: torch.Tensor, points: torch.Tensor, radius: float) -> torch.Tensor:
@@ -169,8 +108,8 @@ def bench_cache(cache_dir: str, head_dir: str, batch_size: int = 32, max_batches
     """Throughput of a TRNet head on cached proposals: inference (no grad, eval mode) and
     training steps (forward, loss, backward, AdamW step), in scenes per second, over the first
     ``max_batches`` batches of the cache (reading from the memory-mapped shards included)."""
-    from trnet.cache import ProposalCache
-    from trnet.model import TRNet
+    from trnet.io.cache import ProposalCache
+    from trnet.model.trnet import TRNet
 
     cache = ProposalCache(cache_dir)
     head = TRNet.from_pretrained(head_dir)
@@ -246,7 +185,7 @@ def run(quick: bool = False, json_path: str | None = None, hivt: bool = False,
         log("4. A TRNet head on cached proposals")
         results["cache"] = bench_cache(cache, head, log=log)
     if latency:
-        from trnet import latency as latency_bench
+        from trnet.bench import latency as latency_bench
 
         log("5. Latency at batch 1, one CPU thread (p50 / p99 wall clock)")
         results["latency"] = latency_bench.run(repeat=10 if quick else 50,

@@ -25,6 +25,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from trnet.adapter import load_first_stage
+from trnet.adapters.constant_velocity import load_first_stage as cv_first_stage
+from trnet.evaluation import evaluators as ev
+from trnet.io import weights
+from trnet.training import jobs as training_jobs
+
 
 def _add_data_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     p.add_argument("--data", required=required, help="data spec, e.g. av1:DIR or sim:DIR")
@@ -162,7 +168,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_export)
 
     try:
-        from trnet.data.cli import add_data_parser
+        from trnet.cli.data import add_data_parser
     except ImportError:  # pragma: no cover - the data CLI ships with trnet
         add_data_parser = None
     if add_data_parser is not None:
@@ -213,15 +219,14 @@ def load_split(args: argparse.Namespace, past: int, future: int):  # type: ignor
 
 
 def _train_cfg(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-    from trnet.train import TrainConfig
+    from trnet.training.loop import TrainConfig
 
     return TrainConfig(epochs=args.epochs, batch_size=args.batch_size, lr=args.lr,
                        weight_decay=args.weight_decay, seed=args.seed)
 
 
 def cmd_train(args: argparse.Namespace) -> int:
-    from trnet import jobs
-    from trnet.train import init_distributed
+    from trnet.training.loop import init_distributed
 
     init_distributed()
     if bool(args.cache) == bool(args.first_stage):
@@ -229,32 +234,32 @@ def cmd_train(args: argparse.Namespace) -> int:
                          "--first-stage baseline --data SPEC")
     tcfg = _train_cfg(args)
     if args.cache:
-        from trnet.cache import ProposalCache
+        from trnet.io.cache import ProposalCache
 
         cache = ProposalCache(args.cache)
         overrides = {"use_tqsa": not args.no_tqsa, "use_pia": not args.no_pia}
         for kv in args.head_option:
             k, _, v = kv.partition("=")
             overrides[k] = json.loads(v)
-        hcfg = jobs.head_config_for(cache, **overrides)
+        hcfg = training_jobs.head_config_for(cache, **overrides)
         n = len(cache)
         n_val = round(n * args.val_fraction)
         idx = list(range(n - n_val))
-        jobs.train_head(cache, args.out, hcfg, tcfg, indices=idx,
+        training_jobs.train_head(cache, args.out, hcfg, tcfg, indices=idx,
                         val_indices=list(range(n - n_val, n)) or None,
                         resume=not args.no_resume, allow_extend=args.extend)
         print(f"wrote {Path(args.out) / 'trnet'}")
         return 0
     if not args.data:
         raise ValueError("trnet train --first-stage: --data SPEC is required")
-    from trnet.baseline import BaselineConfig
+    from trnet.adapters.baseline import BaselineConfig
 
     bcfg = BaselineConfig(past=args.past or 20, horizon=args.future or 30,
                           use_map=args.map is not None or not args.data.startswith("av1"))
     scenes = load_split(args, bcfg.past, bcfg.horizon)
-    jobs.train_baseline(scenes, args.out, bcfg, tcfg, resume=not args.no_resume,
+    training_jobs.train_baseline(scenes, args.out, bcfg, tcfg, resume=not args.no_resume,
                         allow_extend=args.extend)
-    jobs.write_weights_info(args.out, {"adapter": "baseline", "past": bcfg.past,
+    weights.write_weights_info(args.out, {"adapter": "baseline", "past": bcfg.past,
                                        "future": bcfg.horizon,
                                        "map": args.map.split(":")[0] if args.map else None,
                                        "data": args.data, "split": args.split})
@@ -263,38 +268,36 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _first_stage(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-    from trnet import jobs
 
     if args.adapter == "cv" and not args.weights:  # the constant-velocity floor has no weights
         past, future = args.past or 20, args.future or 30
         return ({"adapter": "cv", "past": past, "future": future},
-                jobs.cv_first_stage(None, past=past, future=future))
+                cv_first_stage(None, past=past, future=future))
     if args.adapter and ":" in args.adapter:  # your own first stage: MODULE:CALLABLE
-        info = jobs.read_weights_info(args.weights) if args.weights and \
-            (Path(args.weights) / jobs.WEIGHTS_JSON).is_file() else {}
+        info = weights.read_weights_info(args.weights) if args.weights and \
+            (Path(args.weights) / weights.WEIGHTS_JSON).is_file() else {}
         past, future = args.past or info.get("past", 20), args.future or info.get("future", 30)
         return ({**info, "adapter": args.adapter, "past": past, "future": future},
-                jobs.load_first_stage(args.adapter, args.weights))
+                load_first_stage(args.adapter, args.weights))
     if not args.weights:
         raise ValueError(f"--adapter {args.adapter or 'baseline'}: --weights DIR is required "
                          "(only --adapter cv needs none)")
-    info = jobs.read_weights_info(args.weights)
+    info = weights.read_weights_info(args.weights)
     adapter = args.adapter or info.get("adapter", "baseline")
     if info.get("adapter") and adapter != info["adapter"]:
         raise ValueError(f"--adapter {adapter}: the weights in {args.weights} are for "
                          f"{info['adapter']!r}")
-    jobs.check_map_requirement(info, args.map, args.weights)
-    return info, jobs.load_first_stage(adapter, Path(args.weights) / "first_stage")
+    weights.check_map_requirement(info, args.map, args.weights)
+    return info, load_first_stage(adapter, Path(args.weights) / "first_stage")
 
 
 def cmd_cache(args: argparse.Namespace) -> int:
-    from trnet import jobs
 
     info, first = _first_stage(args)
     scenes = load_split(args, info.get("past", 20), info.get("future", 30))
     if info.get("adapter") == "cv":
-        first = jobs.cv_first_stage(None, info["past"], info["future"], dt=scenes[0].dt)
-    jobs.build_cache(first, scenes, args.out, batch_size=args.batch_size,
+        first = cv_first_stage(None, info["past"], info["future"], dt=scenes[0].dt)
+    training_jobs.build_cache(first, scenes, args.out, batch_size=args.batch_size,
                      meta={"adapter": args.adapter, "weights": str(args.weights),
                            "data": args.data, "map": args.map, "split": args.split})
     print(f"wrote {args.out} ({len(scenes)} scenes)")
@@ -302,22 +305,21 @@ def cmd_cache(args: argparse.Namespace) -> int:
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
-    from trnet import jobs
-    from trnet.model import TRNet
+    from trnet.model.trnet import TRNet
 
     ks = tuple(args.k or (6, 1))
     if args.cache:
-        from trnet.cache import ProposalCache
+        from trnet.io.cache import ProposalCache
 
         if not args.head:
             raise ValueError("trnet eval --cache: --head DIR is required (a folder written by "
                              "save_pretrained); without a head there is nothing to compare")
-        from trnet.provenance import warn_if_other_first_stage
+        from trnet.io.provenance import warn_if_other_first_stage
 
         cache = ProposalCache(args.cache)
         head = TRNet.from_pretrained(args.head)
         warn_if_other_first_stage(args.head, cache)
-        result = jobs.evaluate_cache(head, cache, convention=args.convention, ks=ks,
+        result = ev.evaluate_cache(head, cache, convention=args.convention, ks=ks,
                                      batch_size=args.batch_size)
     else:
         own = bool(args.adapter) and (args.adapter == "cv" or ":" in args.adapter)
@@ -328,16 +330,16 @@ def cmd_eval(args: argparse.Namespace) -> int:
         info, first = _first_stage(args)
         scenes = load_split(args, info.get("past", 20), info.get("future", 30))
         if info.get("adapter") == "cv":  # the floor rolls out at the scenes' own rate
-            first = jobs.cv_first_stage(None, info["past"], info["future"], dt=scenes[0].dt)
+            first = cv_first_stage(None, info["past"], info["future"], dt=scenes[0].dt)
         if args.head:
             head = TRNet.from_pretrained(args.head)
         elif args.weights:
             head = TRNet.from_pretrained(Path(args.weights) / "trnet")
         else:
             head = None  # --adapter cv alone: the floor's own table
-        result = jobs.evaluate_two_stage(first, head, scenes, convention=args.convention, ks=ks,
+        result = ev.evaluate_two_stage(first, head, scenes, convention=args.convention, ks=ks,
                                          batch_size=args.batch_size)
-    print(jobs.format_table(result))
+    print(ev.format_table(result))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
@@ -346,7 +348,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
-    from trnet import bench
+    from trnet.bench import suite as bench
 
     if bool(args.cache) != bool(args.head):
         raise SystemExit("trnet bench: --cache and --head go together")
@@ -357,7 +359,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from trnet.export import export
+    from trnet.deploy.export import export
 
     paths = export(args.head, args.out, onnx=not args.no_onnx, preset=args.preset, aot=args.aot,
                    targets=args.targets, tube_k=args.tube_k, group_k=args.group_k,
@@ -369,7 +371,7 @@ def cmd_export(args: argparse.Namespace) -> int:
 
 
 def cmd_demo(args: argparse.Namespace) -> int:
-    from trnet import demo
+    from trnet.cli import demo
 
     demo.run(out_dir=args.out, sim=args.sim, train=args.train, epochs=args.epochs)
     return 0

@@ -36,17 +36,11 @@ import torch.nn.functional as Fn
 from einops import rearrange
 from torch import Tensor, nn
 
-from trnet.checkpoint import atomic_write_text, load_strict, load_tensors, save_tensors
-from trnet.model import (
-    GatedCrossAttention,
-    _rank_within,
-    check_future,
-    check_sizes,
-    mlp,
-    rotation,
-    scatter_targets,
-    to_local,
-)
+from trnet.io.checkpoint import atomic_write_text, load_strict, load_tensors, save_tensors
+from trnet.model.attention import GatedCrossAttention, mlp
+from trnet.model.frames import rotation, to_local
+from trnet.model.stage import _rank_within
+from trnet.model.trnet import check_future, check_sizes, scatter_targets
 from trnet.point_types import NUM_POINT_TYPES
 from trnet.types import Proposals, Refined, SceneContext
 

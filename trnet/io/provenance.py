@@ -22,8 +22,8 @@ from pathlib import Path
 from typing import Any
 
 from trnet._version import __version__
-from trnet.atomic import sha256_file
-from trnet.checkpoint import PROVENANCE_KEY, WEIGHTS_NAME, read_metadata
+from trnet.io.atomic import sha256_file
+from trnet.io.checkpoint import PROVENANCE_KEY, WEIGHTS_NAME, read_metadata
 
 # The provenance fields that must agree between a head and the cache it is evaluated on.
 COMPARED = ("first_stage_weights_sha256", "adapter")

@@ -31,7 +31,7 @@ def _batches(data: str | None, map_source: str | None, steps: int, batch_size: i
              ) -> tuple[list, object]:
     """``steps`` groups of ``batch_size`` scenes (real AV1 with ``data``) and the batcher."""
     from trnet.adapters.hivt.first_stage import make_batcher
-    from trnet.adapters.hivt.synthetic import av1_sized_scenes
+    from trnet.bench.synthetic import av1_sized_scenes
 
     if data:
         from trnet.data.sources import load_scenes
@@ -50,9 +50,9 @@ def _batches(data: str | None, map_source: str | None, steps: int, batch_size: i
 def worker(args: argparse.Namespace) -> None:
     """One process of one side: ``warmup + steps`` training steps; rank 0 writes the JSON."""
     import torch.distributed as dist
-    from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
 
-    from trnet.train import global_mean, init_distributed
+    from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
+    from trnet.training.loop import global_mean, init_distributed
 
     torch.set_num_threads(1)
     rank, world, _ = init_distributed()
@@ -89,7 +89,7 @@ def worker(args: argparse.Namespace) -> None:
     if rank == 0:
         w = {k: v.detach().clone() for k, v in model.state_dict().items()}
         w.update({f"grad.{n}": g for n, g in first_grad.items()})
-        from trnet.checkpoint import save_tensors
+        from trnet.io.checkpoint import save_tensors
 
         save_tensors(Path(args.out).with_suffix(".safetensors"), w)
         Path(args.out).write_text(json.dumps({
@@ -122,7 +122,7 @@ def run(steps: int = 6, warmup: int = 2, processes: int = 2, rounds: int = 2,
         data: str | None = None, map_source: str | None = None, batch_size: int = 32,
         dropout: float = 0.1, log=print) -> dict:  # type: ignore[no-untyped-def]
     """Both sides, ``rounds`` times in turn; returns the medians and the ratio."""
-    from trnet.checkpoint import load_tensors
+    from trnet.io.checkpoint import load_tensors
 
     args = argparse.Namespace(steps=steps, warmup=warmup, data=data, map=map_source,
                               batch_size=batch_size, dropout=dropout)

@@ -27,14 +27,16 @@ import json
 import time
 from pathlib import Path
 
-from trnet import jobs
-from trnet.atomic import atomic_write_text
-from trnet.baseline import BaselineConfig
-from trnet.cache import ProposalCache
+from trnet.adapters.baseline import BaselineConfig
+from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 from trnet.data.sources import split_scenes
 from trnet.data.store import load_scenes_dir
-from trnet.model import TRNet
-from trnet.train import TrainConfig
+from trnet.evaluation import evaluators as ev
+from trnet.io.atomic import atomic_write_text
+from trnet.io.cache import ProposalCache
+from trnet.model.trnet import TRNet
+from trnet.training import jobs as training_jobs
+from trnet.training.loop import TrainConfig
 
 ASSETS = Path(__file__).resolve().parent / "assets" / "demo"
 AV1_SCENES = ASSETS.parent / "av1" / "heldout.safetensors"
@@ -64,25 +66,25 @@ def train_demo(train, held, out: Path, epochs: int | None = None,  # type: ignor
     past, future = 20, 30
     bcfg = BaselineConfig(past=past, horizon=future)
     if first_stage:
-        jobs.train_baseline(train, weights, bcfg,
+        training_jobs.train_baseline(train, weights, bcfg,
                             TrainConfig(epochs=epochs or FIRST_EPOCHS, batch_size=32),
                             max_agents=MAX_AGENTS, progress=progress, resume=False)
 
     def train_fold(scenes, work: Path):  # type: ignore[no-untyped-def]
         if not (work / "first_stage" / "baseline.safetensors").is_file():
-            jobs.train_baseline(scenes, work, bcfg,
+            training_jobs.train_baseline(scenes, work, bcfg,
                                 TrainConfig(epochs=epochs or FIRST_EPOCHS, batch_size=32),
                                 max_agents=MAX_AGENTS, progress=progress, resume=True)
-        return jobs.baseline_first_stage(work / "first_stage", max_agents=MAX_AGENTS)
+        return baseline_first_stage(work / "first_stage", max_agents=MAX_AGENTS)
 
-    # The head trains on out-of-fold proposals (see jobs.build_out_of_fold_cache): on 240
+    # The head trains on out-of-fold proposals (see training_jobs.build_out_of_fold_cache): on 240
     # scenes the first stage fits its training scenes far better than new ones.
-    cache = ProposalCache(jobs.build_out_of_fold_cache(train, train_fold, out / "oof",
+    cache = ProposalCache(training_jobs.build_out_of_fold_cache(train, train_fold, out / "oof",
                                                        progress=progress))
-    jobs.train_head(cache, weights, jobs.head_config_for(cache, **HEAD_OPTIONS),
+    training_jobs.train_head(cache, weights, training_jobs.head_config_for(cache, **HEAD_OPTIONS),
                     TrainConfig(epochs=epochs or HEAD_EPOCHS, batch_size=32), progress=progress,
                     resume=False)
-    jobs.write_weights_info(weights, {"adapter": "baseline", "past": past, "future": future,
+    weights.write_weights_info(weights, {"adapter": "baseline", "past": past, "future": future,
                                       "map": None, "max_agents": MAX_AGENTS,
                                       "data": "bundled highway-env scenes, training split",
                                       "head_training": "out-of-fold proposals, 2 folds",
@@ -110,7 +112,7 @@ def run(out_dir: str | Path = "trnet-demo", sim: bool = False, train: bool = Fal
         elif not (weights / "trnet" / "trnet.safetensors").is_file():
             raise FileNotFoundError(f"{weights}: no bundled weights; run `trnet demo --sim "
                                     f"--train`")
-        first = jobs.baseline_first_stage(weights / "first_stage", max_agents=MAX_AGENTS)
+        first = baseline_first_stage(weights / "first_stage", max_agents=MAX_AGENTS)
         title = "TRNet refinement on held-out simulated scenes"
     else:
         from trnet.adapters.hivt import load_first_stage
@@ -124,11 +126,11 @@ def run(out_dir: str | Path = "trnet-demo", sim: bool = False, train: bool = Fal
         title = "HiVT-64 + TRNet on held-out Argoverse 1 sequences"
     head = TRNet.from_pretrained(weights / "trnet")
     panels = Panels()
-    result = jobs.evaluate_two_stage(first, head, held_s, progress=progress,
+    result = ev.evaluate_two_stage(first, head, held_s, progress=progress,
                                      on_batch=panels.collect)
     result["weights"] = str(weights)
     result["data"] = "simulated" if sim else "av1"
-    print(jobs.format_table(result))
+    print(ev.format_table(result))
     png = panels.draw(out / "demo.png", head.config.stage_tube_radius(0), title)
     result["panels"] = panels.chosen
     result["seconds"] = time.time() - t0
@@ -148,7 +150,7 @@ class Panels:
         self.chosen: list[dict] = []
 
     def collect(self, batch, p, scene, r) -> None:  # type: ignore[no-untyped-def]
-        from trnet.viz import min_fde
+        from trnet.evaluation.pictures import min_fde
 
         for b, n in p.target_mask.nonzero().tolist():
             if not bool(batch.future_mask[b, n].all()):
@@ -165,7 +167,7 @@ class Panels:
             self.items.append(item)
 
     def draw(self, path: Path, tube_radius: float, title: str) -> Path:
-        from trnet.viz import plot_examples
+        from trnet.evaluation.pictures import plot_examples
 
         picks = [(i, f"first held-out target #{i + 1}")
                  for i in range(min(PANELS_FIRST, len(self.items)))]

@@ -21,8 +21,8 @@ import torch
 from torch import Tensor
 
 from trnet.config import TRNetConfig
-from trnet.dense import nearest_tube_points, tube_lower_bound
-from trnet.ops import _tube_mask_grouped, group_mask_targets
+from trnet.model.masks import _tube_mask_grouped, group_mask_targets
+from trnet.model.neighbours import nearest_tube_points, tube_lower_bound
 from trnet.types import Proposals, SceneContext
 
 QUANTILES = (0.5, 0.9, 0.95, 0.99, 1.0)
@@ -96,8 +96,8 @@ def summarise(sizes: dict[str, Tensor], caps: dict[str, Sequence[int]]) -> dict:
 
 
 def main(argv: Sequence[str] | None = None) -> dict:
-    from trnet.cache import ProposalCache
-    from trnet.model import TRNet
+    from trnet.io.cache import ProposalCache
+    from trnet.model.trnet import TRNet
 
     ap = argparse.ArgumentParser(prog="python -m trnet.neighbour_stats", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -15,10 +15,13 @@ acceleration and yaw rate), so TRNet wraps it like any other first stage (``--ad
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import torch
 from torch import Tensor, nn
 
+from trnet.adapter import FirstStage
+from trnet.data.batch import collate
 from trnet.data.scene import Batch
 from trnet.types import Proposals
 
@@ -166,3 +169,12 @@ class ConstantVelocityAdapter:
 
 __all__ = ["ConstantVelocity", "ConstantVelocityAdapter", "ConstantVelocityConfig",
            "FEATURE_DIM"]
+
+
+def load_first_stage(directory: str | Path | None = None, past: int = 20, future: int = 30,
+                     max_agents: int = 64, dt: float = 0.1) -> FirstStage:
+    """The constant-velocity floor (``--adapter cv``) for windows of ``past`` and ``future``
+    steps of ``dt`` seconds: no weights, so ``directory`` is ignored."""
+    cv = ConstantVelocity(ConstantVelocityConfig(past=past, horizon=future, dt=dt))
+    return FirstStage(cv, ConstantVelocityAdapter(),
+                      lambda scenes: collate(scenes, past, future, max_agents=max_agents))

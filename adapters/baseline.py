@@ -16,14 +16,19 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as Fn
 from einops import rearrange
 from torch import Tensor, nn
 
+from trnet.adapter import FirstStage
+from trnet.data.batch import collate
 from trnet.data.scene import Batch
-from trnet.model import GatedCrossAttention, mlp, rotation, to_local, to_scene
+from trnet.io.checkpoint import atomic_write_text, load_strict, load_tensors, save_tensors
+from trnet.model.attention import GatedCrossAttention, mlp
+from trnet.model.frames import rotation, to_local, to_scene
 from trnet.point_types import NUM_POINT_TYPES
 from trnet.types import Proposals, SceneContext
 
@@ -144,8 +149,6 @@ class BaselinePredictor(nn.Module):
         return reg + Fn.cross_entropy(out["logits"][b, n], best)
 
     def save(self, directory: str | Path) -> Path:
-        from trnet.checkpoint import atomic_write_text, save_tensors
-
         directory = Path(directory)
         atomic_write_text(directory / "baseline_config.json",
                           __import__("json").dumps(asdict(self.config), indent=2) + "\n")
@@ -156,8 +159,6 @@ class BaselinePredictor(nn.Module):
     @classmethod
     def load(cls, directory: str | Path) -> BaselinePredictor:
         import json
-
-        from trnet.checkpoint import load_strict, load_tensors
 
         directory = Path(directory)
         path = directory / "baseline_config.json"
@@ -200,3 +201,12 @@ class BaselineAdapter:
     @staticmethod
     def targets(batch: Batch) -> tuple[Tensor, Tensor]:
         return batch.future, batch.future_mask
+
+
+def load_first_stage(directory: str | Path | None = None, predictor: nn.Module | None = None,
+                     past: int = 20, future: int = 30, max_agents: int = 64) -> FirstStage:
+    """The built-in predictor from its weights folder (``--adapter baseline``)."""
+    pred: Any = predictor if predictor is not None else BaselinePredictor.load(directory)  # type: ignore[arg-type]
+    c = pred.config
+    return FirstStage(pred, BaselineAdapter(),
+                      lambda scenes: collate(scenes, c.past, c.horizon, max_agents=max_agents))
