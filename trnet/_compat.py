@@ -77,9 +77,11 @@ class _Loader(importlib.abc.Loader):
 
     # runpy (python -m) asks for the code to run as __main__
     def get_code(self, fullname: str) -> types.CodeType:
-        src = (f"import importlib, warnings\nwarnings.warn({fullname!r} + ' moved to ' + "
-               f"{MOVED[fullname][0]!r}, DeprecationWarning)\n"
-               f"raise SystemExit(importlib.import_module({MOVED[fullname][0]!r}).main())\n")
+        new = MOVED[fullname][0]
+        src = (f"import importlib, importlib.util, sys, warnings\n"
+               f"warnings.warn({fullname!r} ' moved to ' {new!r}, DeprecationWarning)\n"
+               f"sys.argv[0] = importlib.util.find_spec({new!r}).origin\n"
+               f"raise SystemExit(importlib.import_module({new!r}).main())\n")
         return compile(src, f"<{fullname}>", "exec")
 
     def is_package(self, fullname: str) -> bool:

@@ -1,4 +1,4 @@
-"""R-Pred's ablation on real Argoverse 1 with the built-in first stage (issues 3 and 7).
+"""R-Pred's ablation on real Argoverse 1 with the built-in first stage.
 
     python examples/av1/run_ablation.py --work runs/av1 [--first-epochs 6 --head-epochs 8]
 

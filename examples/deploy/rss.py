@@ -1,4 +1,4 @@
-"""Issue 13 §6: peak RSS of ``trnet eval --cache`` against ``--batch-size``, with the head's
+"""Peak RSS of ``trnet eval --cache`` against ``--batch-size``, with the head's
 target chunking (``memory_budget_mb``) on and off.
 
     python examples/deploy/rss.py --work runs/rss [--scenes 8] [--batch-sizes 1,2,4,8]

@@ -1,4 +1,4 @@
-"""Issue 12's head ablation on one proposal cache: today's head against the identity start,
+"""The head ablation on one proposal cache: today's head against the identity start,
 concat against per-mode scores, and 1, 2 and 3 refinement stages.
 
     python examples/heads/run.py --cache CACHE --train 2400 --work runs/heads-hivt --epochs 8

@@ -1,4 +1,4 @@
-"""Issue 11 §4: TRNet's gain as the first stage gets stronger.
+"""TRNet's gain as the first stage gets stronger.
 
     python examples/hivt/chain.py --run /work/runs/hivt-long --epochs 3,7,15,63 --work runs/chain
 
@@ -38,7 +38,7 @@ HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 from train_long import DATA, chain_order
 
-CV_FLOOR = 3.600  # the constant-velocity floor's held-out minFDE6 (docs/results.md §1b)
+CV_FLOOR = 3.600  # the constant-velocity floor's held-out minFDE6 (docs/results.md section 3)
 
 
 def main() -> None:

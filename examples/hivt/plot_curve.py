@@ -1,4 +1,4 @@
-"""The long HiVT-64 run's learning curve (issue 11): training and validation loss, and minFDE6 on
+"""The long HiVT-64 run's learning curve: training and validation loss, and minFDE6 on
 the validation split and on 200 fitted sequences, per epoch.
 
     python examples/hivt/plot_curve.py examples/hivt/long_run/log.json docs/img/hivt-curve.png

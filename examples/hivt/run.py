@@ -1,5 +1,5 @@
 """R-Pred's main setting on real Argoverse 1: HiVT-64 (the pure-PyTorch port) as the first
-stage, with the navigation map (issues 4 and 7).
+stage, with the navigation map.
 
     python examples/hivt/run.py --work runs/hivt --epochs 4 --head-epochs 5
 

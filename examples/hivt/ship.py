@@ -1,4 +1,4 @@
-"""Issue 11 §4–5: the head for the final HiVT-64, trained on in-sample and on out-of-fold
+"""The head for the final HiVT-64, trained on in-sample and on out-of-fold
 proposals, the better kept on validation, and the pair published.
 
     python examples/hivt/ship.py --run /work/runs/pilot-b8 --epoch 58 \

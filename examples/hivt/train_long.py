@@ -1,4 +1,4 @@
-"""Issue 11: one long HiVT-64 run on the AV1 training data, resumable across sessions, every
+"""One long HiVT-64 run on the AV1 training data, resumable across sessions, every
 choice made on a validation split carved from the training sequences.
 
     python examples/hivt/train_long.py --work /work/runs/hivt-long --epochs 64
@@ -24,7 +24,7 @@ Each epoch writes, under ``--work``:
 
 - ``hivt_train/train_state.safetensors``: model, optimizer, scheduler and RNG (atomic), from which
   a killed run resumes;
-- ``epochs/epoch-NNN.safetensors``: the model alone (2.6 MB), for the chain of issue 11 §4;
+- ``epochs/epoch-NNN.safetensors``: the model alone (2.6 MB), for the gain-along-checkpoints chain (chain.py);
 - ``hivt_train/log/epoch-NNN.json``: training loss, and HiVT's loss, minADE6, minFDE6, MR6 and
   minFDE1 on the validation split and on a fixed 200 of the fitted sequences (``fit200``: the
   in-sample side of the train/validation gap).

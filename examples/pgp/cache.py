@@ -5,7 +5,7 @@
 Reads the same ScenarioNet nuScenes windows as ``run.py`` (2 Hz, split by scene, training
 windows at ``--cache-stride``, held-out ones at ``--heldout-stride``) and writes
 ``WORK/cache_train`` and ``WORK/cache_heldout`` through the committed first stage, loaded as
-``trnet eval --adapter pgp`` loads it. Then, for example (issue 12 §4)::
+``trnet eval --adapter pgp`` loads it. Then, for example (the head-options table)::
 
     python examples/heads/run.py --cache runs/pgp-cache/cache_train \\
         --held-cache runs/pgp-cache/cache_heldout --train 1000 --work runs/heads-pgp \\

@@ -1,4 +1,4 @@
-"""R-Pred's nuScenes setting on the real ScenarioNet nuScenes scenes (issue 5).
+"""R-Pred's nuScenes setting on the real ScenarioNet nuScenes scenes.
 
     python examples/pgp/run.py                       # ~15 min on one CPU core
     python examples/pgp/run.py --work runs/pgp --weights-out examples/pgp/weights

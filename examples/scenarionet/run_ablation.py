@@ -1,5 +1,5 @@
 """R-Pred's ablation on the real ScenarioNet scenes (10 nuScenes-mini scenes + 1 Waymo scene),
-with the built-in first stage and their HD maps (issue 3, item 3).
+with the built-in first stage and their HD maps.
 
     python examples/scenarionet/run_ablation.py --work runs/scenarionet
 

@@ -1,4 +1,4 @@
-"""R-Pred's ablation on the bundled simulated scenes, with maps (issue 3), and the bundled demo
+"""R-Pred's ablation on the bundled simulated scenes, with maps, and the bundled demo
 weights.
 
     python examples/sim/run_ablation.py --work runs/sim [--publish]

@@ -8,9 +8,26 @@ By default (real Argoverse 1 scenes):
    HiVT-64 first stage and TRNet head (``trnet/assets/hivt``, the same folder as
    ``examples/hivt/weights``).
 2. Refines every target and prints the before/after table with the paired bootstrap.
-3. Writes ``demo.png`` (panels chosen by a stated rule: the first two held-out targets, the
-   largest improvement and the largest degradation in minFDE6, each labelled) and
-   ``results.json`` into ``--out`` (default ``./trnet-demo``).
+3. Writes ``results.json`` and ``demo.png`` into ``--out`` (default ``./trnet-demo``).
+
+The picture (:func:`trnet.evaluation.pictures.plot_changes`) carries the headline (minFDE6 before
+and after, the change and its paired-bootstrap 95% interval) and four panels chosen by one fixed
+rule, stated on the figure, so that both directions of the change are shown as they occur:
+
+* top row, improvements: the target whose minFDE6 dropped most, and the median target among
+  those improved by more than :data:`VISIBLE` metres;
+* bottom row, degradations: the target whose minFDE6 rose most, and the median target among
+  those worsened by more than :data:`VISIBLE` metres;
+
+with the counts of targets better, worse and within :data:`VISIBLE` metres. A row whose group is
+empty says so instead of showing a target. Each panel is zoomed on the endpoints (the whole scene
+is in the overview beside it), and framed and labelled green ("better by 2.44 m") or red ("worse
+by 0.31 m").
+
+The picture needs matplotlib (``pip install 'trnet[viz]'``). Without it the demo says so in one
+line *before* the evaluation, then runs it and writes the table and ``results.json`` but no
+``demo.png`` (``results.json`` then has ``"picture": null``): the numbers are the demo's result,
+the picture illustrates them.
 
 The data are Argoverse 1 (CC BY-NC-SA 4.0) with navigation maps from OpenStreetMap (CC BY-NC 4.0);
 see ``trnet/assets/av1/LICENSE.md``. The code stays Apache-2.0.
@@ -32,16 +49,17 @@ from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 from trnet.data.sources import split_scenes
 from trnet.data.store import load_scenes_dir
 from trnet.evaluation import evaluators as ev
+from trnet.io import weights as weights_info
 from trnet.io.atomic import atomic_write_text
 from trnet.io.cache import ProposalCache
 from trnet.model.trnet import TRNet
 from trnet.training import jobs as training_jobs
 from trnet.training.loop import TrainConfig
 
-ASSETS = Path(__file__).resolve().parent / "assets" / "demo"
+ASSETS = Path(__file__).resolve().parent.parent / "assets" / "demo"  # trnet/assets/demo
 AV1_SCENES = ASSETS.parent / "av1" / "heldout.safetensors"
 HIVT_WEIGHTS = ASSETS.parent / "hivt"
-PANELS_FIRST = 2  # the picture: the first two held-out targets, then the largest gain and loss
+VISIBLE = 0.5  # metres: a change of minFDE6 the picture's "median" panels count as visible
 TRAIN_FRACTION = 0.8
 FIRST_EPOCHS = 30
 HEAD_EPOCHS = 30
@@ -84,7 +102,7 @@ def train_demo(train, held, out: Path, epochs: int | None = None,  # type: ignor
     training_jobs.train_head(cache, weights, training_jobs.head_config_for(cache, **HEAD_OPTIONS),
                     TrainConfig(epochs=epochs or HEAD_EPOCHS, batch_size=32), progress=progress,
                     resume=False)
-    weights.write_weights_info(weights, {"adapter": "baseline", "past": past, "future": future,
+    weights_info.write_weights_info(weights, {"adapter": "baseline", "past": past, "future": future,
                                       "map": None, "max_agents": MAX_AGENTS,
                                       "data": "bundled highway-env scenes, training split",
                                       "head_training": "out-of-fold proposals, 2 folds",
@@ -125,25 +143,57 @@ def run(out_dir: str | Path = "trnet-demo", sim: bool = False, train: bool = Fal
         first = load_first_stage(weights / "first_stage")
         title = "HiVT-64 + TRNet on held-out Argoverse 1 sequences"
     head = TRNet.from_pretrained(weights / "trnet")
-    panels = Panels()
+    missing = picture_unavailable()
+    if missing:
+        print(f"trnet demo: no demo.png: {missing}; the table and results.json only")
+    panels = None if missing else Panels()
     result = ev.evaluate_two_stage(first, head, held_s, progress=progress,
-                                     on_batch=panels.collect)
+                                   on_batch=None if panels is None else panels.collect)
     result["weights"] = str(weights)
     result["data"] = "simulated" if sim else "av1"
     print(ev.format_table(result))
-    png = panels.draw(out / "demo.png", head.config.stage_tube_radius(0), title)
-    result["panels"] = panels.chosen
+    png = None
+    if panels is not None:
+        png = panels.draw(out / "demo.png", head.config.stage_tube_radius(0), title, result)
+    result["panels"] = [] if panels is None else panels.chosen
+    result["picture"] = None if png is None else str(png)
     result["seconds"] = time.time() - t0
     atomic_write_text(out / "results.json", json.dumps(result, indent=2) + "\n")
-    print(f"wrote {out / 'results.json'} and {png} ({result['seconds']:.0f} s)")
+    wrote = f"{out / 'results.json'}" + (f" and {png}" if png is not None else "")
+    print(f"wrote {wrote} ({result['seconds']:.0f} s)")
     return result
+
+
+def picture_unavailable() -> str | None:
+    """Why ``demo.png`` cannot be drawn (matplotlib is missing), or ``None``; checked before the
+    evaluation so that the message comes first."""
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return "the picture needs matplotlib: pip install 'trnet[viz]'"
+    return None
+
+
+def headline(result: dict) -> str:
+    """``minFDE6 2.035 m → 1.928 m (-5.3%, paired bootstrap 95% CI [-8.4%, -2.1%]) over 300
+    held-out targets`` from a result dict of the evaluators."""
+    k = result["k"]
+    a, b = result["first_stage"]["minFDE"], result["refined"]["minFDE"]
+    text = f"minFDE{k} {a:.3f} m → {b:.3f} m ({(b - a) / a * 100:+.1f}%"
+    paired = result.get("paired", {}).get("minFDE")
+    if paired:
+        lo, hi = paired["ci"]
+        text += (f", paired bootstrap 95% CI [{lo * 100:+.1f}%, {hi * 100:+.1f}%], "
+                 f"P(no gain) {paired['p_no_gain']:.3f}")
+    return text + f") over {result['num_samples']} held-out targets"
 
 
 class Panels:
     """Collects every refined target of a run (``collect`` is ``evaluate_batches``'s
-    ``on_batch``), then draws the panels chosen by the stated rule: the first
-    :data:`PANELS_FIRST` targets in data order, the largest improvement and the largest
-    degradation in minFDE over the modes (among the rest)."""
+    ``on_batch``), then draws the panels chosen by the rule of the module docstring: the largest
+    improvement and the median of the targets improved by more than :data:`VISIBLE` metres, the
+    largest degradation and the median of those worsened by more than :data:`VISIBLE` metres (in
+    minFDE over the modes)."""
 
     def __init__(self) -> None:
         self.items: list[dict] = []
@@ -161,30 +211,52 @@ class Panels:
                 "target": n, "future": batch.future[b, n].numpy(),
                 "proposals": p.trajectories[b, n].numpy(), "proposal_scores": p.scores[b, n].numpy(),
                 "refined": r.trajectories[b, n].numpy(), "refined_scores": r.scores[b, n].numpy(),
-                "points": scene.points[b][pm].numpy(), "title": f"{batch.scene_ids[b]} (agent {n})"}
+                "points": scene.points[b][pm].numpy(), "title": f"scene {batch.scene_ids[b]}, agent {n}"}
             item["change"] = (min_fde(item["refined"], item["future"])
                               - min_fde(item["proposals"], item["future"]))
             self.items.append(item)
 
-    def draw(self, path: Path, tube_radius: float, title: str) -> Path:
-        from trnet.evaluation.pictures import plot_examples
+    def choose(self) -> tuple[list[tuple[int | None, str]], dict[str, int]]:
+        """``[(item index or None, label)]`` in panel order, and the counts of targets better,
+        worse and within :data:`VISIBLE` metres."""
+        change = [it["change"] for it in self.items]
+        better = sorted((i for i, c in enumerate(change) if c < -VISIBLE), key=change.__getitem__)
+        worse = sorted((i for i, c in enumerate(change) if c > VISIBLE),
+                       key=change.__getitem__, reverse=True)
+        counts = {"targets": len(change), "better": len(better), "worse": len(worse),
+                  "within": len(change) - len(better) - len(worse)}
+        picks: list[tuple[int | None, str]] = []
+        for group, word in ((better, "improvement"), (worse, "degradation")):
+            if not group:
+                picks += [(None, f"no target with a {word} above {VISIBLE:g} m")]
+                continue
+            picks.append((group[0], f"largest {word}"))
+            rest = group[1:]
+            if rest:  # the median of the group, the extreme left out (the lower middle if even)
+                picks.append((rest[(len(rest) - 1) // 2],
+                              f"median {word} (of {len(group)} above {VISIBLE:g} m)"))
+        return picks, counts
 
-        picks = [(i, f"first held-out target #{i + 1}")
-                 for i in range(min(PANELS_FIRST, len(self.items)))]
-        rest = [i for i in range(len(self.items)) if i >= PANELS_FIRST]
-        if rest:
-            gain = min(rest, key=lambda i: self.items[i]["change"])
-            picks.append((gain, "largest improvement"))
-            others = [i for i in rest if i != gain]
-            if others:
-                loss = max(others, key=lambda i: self.items[i]["change"])
-                worse = self.items[loss]["change"] > 0
-                picks.append((loss, "largest degradation" if worse
-                              else "smallest improvement (no target got worse)"))
-        panels = []
+    def draw(self, path: Path, tube_radius: float, title: str, result: dict) -> Path:
+        from trnet.evaluation.pictures import plot_changes
+
+        picks, counts = self.choose()
+        panels: list[dict] = []
         for i, label in picks:
+            if i is None:
+                panels.append({"empty": label})
+                self.chosen.append({"scene": None, "label": label, "minFDE_change_m": None})
+                continue
             item = {k: v for k, v in self.items[i].items() if k != "change"}
             panels.append({**item, "label": label})
             self.chosen.append({"scene": item["title"], "label": label,
                                 "minFDE_change_m": float(self.items[i]["change"])})
-        return plot_examples(panels, path, tube_radius, suptitle=title)
+        caption = (f"Panels, by a fixed rule: top, the largest improvement in minFDE6 and the "
+                   f"median of the {counts['better']} targets better by more than {VISIBLE:g} m; "
+                   f"bottom, the largest degradation and the median of the {counts['worse']} "
+                   f"worse by more than {VISIBLE:g} m ({counts['within']} of "
+                   f"{counts['targets']} changed by less).\nEach panel is zoomed on the "
+                   "endpoints, framed green (better) or red (worse); the whole scene is beside "
+                   "it, the zoom boxed.")
+        return plot_changes(panels, path, tube_radius, title=title, headline=headline(result),
+                            caption=caption)
