@@ -27,6 +27,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
 from trnet.adapters.hivt.builder import (
     DEFAULT_LANE_TYPES,
     build_from_batch,
@@ -36,7 +37,6 @@ from trnet.adapters.hivt.builder import (
 from trnet.adapters.hivt.graph import rotation_matrices
 from trnet.adapters.hivt.inputs import get_field
 from trnet.adapters.hivt.loss import hivt_training_loss
-
 from trnet.point_types import LANE_CENTERLINE
 from trnet.types import Proposals, SceneContext
 

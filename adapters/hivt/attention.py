@@ -16,6 +16,7 @@ from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
+
 from trnet.adapters.hivt.graph import scatter_sum, segment_softmax
 
 EDGE_CHUNK = 8192

@@ -40,8 +40,8 @@ from typing import Any
 import numpy as np
 import torch
 from torch import Tensor
-from trnet.adapters.hivt.inputs import empty_lanes
 
+from trnet.adapters.hivt.inputs import empty_lanes, get_field
 from trnet.point_types import LANE_CENTERLINE, ROAD_CENTERLINE
 
 DEFAULT_LANE_TYPES = (LANE_CENTERLINE, ROAD_CENTERLINE)
@@ -459,8 +459,6 @@ def padded_layout(inputs: Any) -> tuple[Tensor, Tensor, int, int]:
     ``batch`` defaults to all zeros (one scene); ``slot`` to each node's index within its scene
     (``node - ptr[batch]``); ``N_pad`` to ``num_slots`` or the largest slot + 1.
     """
-    from trnet.adapters.hivt.inputs import get_field
-
     x = get_field(inputs, "x")
     n = int(x.shape[0])
     bidx = get_field(inputs, "batch")

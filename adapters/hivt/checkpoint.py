@@ -20,9 +20,9 @@ from typing import Any
 
 import torch
 from torch import Tensor
-from trnet.adapters.hivt.model import HiVT, HiVTConfig
 
 from trnet import errors
+from trnet.adapters.hivt.model import HiVT, HiVTConfig
 from trnet.io.checkpoint import atomic_write, load_tensors, save_tensors
 
 CONFIG_KEY = "hivt_config"

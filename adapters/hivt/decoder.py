@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
 from trnet.adapters.hivt.embedding import init_hivt_weights
 
 

@@ -1,4 +1,4 @@
-"""HiVT as a named first stage for :mod:`trnet.jobs` (``--adapter hivt``).
+"""HiVT as a named first stage (``--adapter hivt``; :class:`trnet.FirstStage`).
 
 A first-stage folder holds the port's weights ``hivt.safetensors`` and config ``hivt.json``
 (:func:`save_first_stage`), and optionally ``hivt_adapter.json`` with the adapter's options::
@@ -16,10 +16,12 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from trnet.adapter import FirstStage
 from trnet.adapters.hivt.adapter import HiVTAdapter
 from trnet.adapters.hivt.builder import DEFAULT_LANE_TYPES
 from trnet.adapters.hivt.checkpoint import _atomic, load_safetensors, save_safetensors
 from trnet.adapters.hivt.model import HiVT
+from trnet.data.batch import collate
 
 WEIGHTS_FILE = "hivt.safetensors"
 ADAPTER_JSON = "hivt_adapter.json"
@@ -41,18 +43,14 @@ def save_first_stage(model: HiVT, directory: str | Path, **options: Any) -> Path
 def make_batcher(past: int, future: int,  # type: ignore[no-untyped-def]
                  max_agents: int | None = None):
     """``scenes -> trnet Batch`` for HiVT."""
-    from trnet.data.batch import collate
-
     def make_batch(scenes: Sequence[Any]) -> Any:
         return collate(scenes, past, future, max_agents=max_agents)
 
     return make_batch
 
 
-def load_first_stage(directory: str | Path):  # type: ignore[no-untyped-def]
-    """``trnet.jobs.FirstStage`` for a folder written by :func:`save_first_stage`."""
-    from trnet.adapter import FirstStage
-
+def load_first_stage(directory: str | Path) -> FirstStage:
+    """The :class:`trnet.FirstStage` of a folder written by :func:`save_first_stage`."""
     directory = Path(directory)
     weights = directory / WEIGHTS_FILE
     if not weights.is_file():

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import torch
 from torch import Tensor, nn
+
 from trnet.adapters.hivt.attention import GatedAttentionBlock
 from trnet.adapters.hivt.embedding import (
     MultipleInputEmbedding,

@@ -9,6 +9,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
+
 from trnet.adapters.hivt.attention import GatedAttentionBlock
 from trnet.adapters.hivt.embedding import (
     MultipleInputEmbedding,

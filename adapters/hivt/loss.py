@@ -13,6 +13,7 @@ from typing import Any
 import torch
 import torch.nn.functional as F
 from torch import Tensor
+
 from trnet.adapters.hivt.graph import rotation_matrices
 from trnet.adapters.hivt.inputs import get_field
 

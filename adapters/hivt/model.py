@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from torch import Tensor, nn
+
 from trnet.adapters.hivt.decoder import MLPDecoder
 from trnet.adapters.hivt.global_interactor import GlobalInteractor
 from trnet.adapters.hivt.graph import rotation_matrices

@@ -1,4 +1,4 @@
-"""PGP as a named first stage for :mod:`trnet.jobs` (``--adapter pgp``).
+"""PGP as a named first stage (``--adapter pgp``; :class:`trnet.FirstStage`).
 
 A first-stage folder holds the port's ``pgp.safetensors`` and ``pgp_config.json`` (:func:`save_pgp`)
 and, optionally, ``pgp_adapter.json`` with the adapter's options::
@@ -25,6 +25,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from trnet.adapter import FirstStage
 from trnet.data.batch import collate
 from trnet.data.scene import Scene
 from trnet.io.checkpoint import atomic_write_text
@@ -65,10 +66,8 @@ def save_first_stage(model: PGP, directory: str | Path, **options: Any) -> Path:
     return Path(directory)
 
 
-def load_first_stage(directory: str | Path):  # type: ignore[no-untyped-def]
-    """``trnet.jobs.FirstStage`` for a folder written by :func:`save_first_stage`."""
-    from trnet.adapter import FirstStage
-
+def load_first_stage(directory: str | Path) -> FirstStage:
+    """The :class:`trnet.FirstStage` of a folder written by :func:`save_first_stage`."""
     directory = Path(directory)
     opts: dict[str, Any] = {}
     if (directory / ADAPTER_JSON).is_file():
