@@ -1,5 +1,6 @@
 """SmartRefine head: identity at init, equivariance, padding, the radius rule against a brute
-force, save/load, learning a known correction, adaptive stopping, bad input."""
+force, its config, learning a known correction, adaptive stopping, bad input. Its checkpoints
+(the one format of every head) are tested in test_checkpoint.py."""
 
 from __future__ import annotations
 
@@ -21,7 +22,7 @@ from trnet.heads.smartrefine import (
     anchor_frames,
     context_edges,
 )
-from trnet.model.frames import rotation, to_local
+from trnet.frames import rotation, to_local
 
 
 def head(p, seed=0, fresh=False, **kw):
@@ -381,34 +382,8 @@ def test_adaptive_stop_keeps_each_targets_last_good_iteration():
 
 
 # --------------------------------------------------------------------------------------------
-# Checkpoints and config
+# Config
 # --------------------------------------------------------------------------------------------
-def test_save_load_round_trip_is_exact(tmp_path):
-    p, s = random_inputs(seed=11, dtype=torch.float32)
-    m = perturb(SmartRefine(SmartRefineConfig(p.feature_dim, p.num_modes, p.horizon,
-                                              d_model=16, num_heads=2, seg_num=3,
-                                              max_context_points=7))).eval()
-    m.save_pretrained(tmp_path / "h")
-    assert sorted(f.name for f in (tmp_path / "h").iterdir()) == [
-        "smartrefine.safetensors", "smartrefine_config.json"]
-    m2 = SmartRefine.from_pretrained(tmp_path / "h").eval()
-    assert m2.config == m.config
-    for k, v in m.state_dict().items():
-        assert torch.equal(v, m2.state_dict()[k]), k
-    with torch.no_grad():
-        a, c = m(p, s), m2(p, s)
-    assert torch.equal(a.trajectories, c.trajectories) and torch.equal(a.scores, c.scores)
-    # a head of another shape does not load silently
-    other = SmartRefine(SmartRefineConfig(p.feature_dim, p.num_modes, p.horizon, d_model=16,
-                                          num_heads=2, seg_num=2))
-    other.save_pretrained(tmp_path / "o")
-    (tmp_path / "o" / "smartrefine_config.json").write_text(m.config.to_json())
-    with pytest.raises(ValueError, match=r"unexpected keys.*encoders\.2|missing keys.*encoders\.2"):
-        SmartRefine.from_pretrained(tmp_path / "o")
-    with pytest.raises(FileNotFoundError, match="smartrefine_config.json"):
-        SmartRefine.from_pretrained(tmp_path / "nowhere")
-
-
 def test_config_json_round_trip_and_errors(tmp_path):
     cfg = SmartRefineConfig(64, 6, 30, stop_threshold=0.9, max_context_points=64)
     path = tmp_path / "c.json"

@@ -1,23 +1,16 @@
-"""``TRNetConfig``: every hyperparameter of a TRNet head, validated and stored as JSON."""
+"""``TRNetConfig``: every hyperparameter of a TRNet head, validated; its JSON form (and the
+``"head_type": "trnet"`` it carries) is :class:`trnet.heads.base.HeadConfig`'s."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
 import math
-from dataclasses import dataclass, fields
-from pathlib import Path
+from dataclasses import dataclass
 from typing import Any
 
+from trnet.heads.base import HeadConfig
 from trnet.point_types import NUM_POINT_TYPES
 
 SCORE_HEADS = ("concat", "per_mode")
-ATTENTION_MODES = ("edges", "dense")
-# Fields added after heads were first shipped: a saved config without them is read with the
-# behaviour it was trained with.
-LEGACY_DEFAULTS: dict[str, Any] = {"identity_init": False, "score_head": "concat",
-                                   "num_stages": 1, "stage_loss_weights": None,
-                                   "attention": "edges"}
 
 
 def _non_negative(name: str, v: Any) -> float:
@@ -39,7 +32,7 @@ def _per_stage(name: str, v: Any, stages: int, scalar: bool = True) -> Any:
 
 
 @dataclass
-class TRNetConfig:
+class TRNetConfig(HeadConfig):
     """Configuration of a TRNet head.
 
     Required:
@@ -63,20 +56,12 @@ class TRNetConfig:
         predict_residual: the regression head predicts a correction added to the proposal
             (in the target's frame) rather than an absolute trajectory. Default True: with a
             strong first stage the refinement starts from the proposal instead of from zero.
-        encode_proposal: add an MLP embedding of the proposal's waypoints (in the target's frame)
-            to the query feature. The paper uses the feature alone (its appendix shows features
-            beat re-encoded trajectories); we add, not replace. Default True.
-        relative_neighbours: PIA keys carry the neighbour proposal's waypoints expressed in the
-            target's frame. Needed when features are agent-centric (HiVT), because an
-            agent-centric feature says nothing about where the neighbour is. Default True.
         tube_edge_features: TQSA keys carry each map point's offset from the nearest waypoint of
             the querying proposal, so the same point looks different to different modes.
             Default True.
         max_tube_points: keep only each proposal's nearest ``max_tube_points`` map points of its
             tube (by distance to the nearest waypoint). ``None`` (default) pools every point in
             the tube, as the paper does; a cap bounds the cost on dense HD maps with many targets.
-        neighbour_samples: how many waypoints of a neighbour's proposal (evenly spaced, ending at
-            the last) ``relative_neighbours`` encodes.
         min_scale: lower bound added to the Laplace scale.
 
     Never worse, order-free, cascaded (issue 12):
@@ -95,28 +80,26 @@ class TRNetConfig:
         stage_loss_weights: the weight of each stage's loss term (default 1 each).
 
     Deployment and memory (issues 15 and 13):
-        attention: ``"edges"`` (default): attention over exact, data-dependent edge lists (every
-            point of a tube, every grouped proposal). ``"dense"``: a static-shape mode for
-            export: each proposal keeps its ``tube_k`` nearest tube points and its ``group_k``
-            nearest grouped neighbour proposals, padded with masks (:mod:`trnet.dense`). Both
-            use the same weights, so a head trained in one mode runs in the other; when no tube
-            or group exceeds its cap (and no target has more than ``tube_candidates``
-            candidate points or ``group_candidates`` grouped proposals) they agree to float
-            rounding, otherwise dense equals edges with ``max_tube_points=tube_k`` (and the
-            nearest ``group_k`` grouped proposals).
-        tube_k: ``K``, tube points kept per proposal in the dense mode.
-        group_k: ``G``, grouped neighbour proposals kept per proposal in the dense mode.
+        The caps of the exported graph only (``trnet export``,
+        :class:`trnet.deploy.export.DeployableHead`), where no shape may depend on the data. In
+        eager training and evaluation the slot counts come from the batch, so nothing is
+        truncated (:mod:`trnet.model.neighbours`); the graph agrees with eager mode exactly when
+        no tube or group of a batch exceeds its cap, and otherwise keeps the nearest members:
+        tube_k: ``K``, tube points kept per proposal (at most ``max_tube_points``).
+        group_k: ``G``, grouped neighbour proposals kept per proposal.
         tube_candidates: ``P``, candidate points kept per target (by a lower bound of their
             distance, over all modes) before the exact distances; ``None``: ``2 * tube_k``.
         group_candidates: ``Q``, candidate neighbour proposals kept per target (those grouped
             with any of its modes, nearest first); their keys and values are computed once and
             shared by the target's modes. ``None``: ``2 * group_k``.
         memory_budget_mb: the forward pass refines its targets in chunks whose estimated
-            working memory stays under this many MiB (``None``: all targets at once). The
-            estimate is exact in the dense mode, and assumes tubes of at most 10% of the map
-            (or ``max_tube_points``) in the edge mode. It bounds inference; in training the
-            autograd graph keeps every chunk.
+            working memory stays under this many MiB (``None``: all targets at once): half for
+            the neighbour search, sized by the scene, and half for the attention, sized by the
+            slot counts that search found (:func:`trnet.model.stage.target_bytes`). It bounds
+            inference; in training the autograd graph keeps every chunk.
     """
+
+    head_type = "trnet"  # trnet_config.json's "head_type" (not a field: trnet.heads.base)
 
     feature_dim: int
     num_modes: int
@@ -131,17 +114,13 @@ class TRNetConfig:
     use_tqsa: bool = True
     use_pia: bool = True
     predict_residual: bool = True
-    encode_proposal: bool = True
-    relative_neighbours: bool = True
     tube_edge_features: bool = True
-    neighbour_samples: int = 6
     max_tube_points: int | None = None
     min_scale: float = 1e-3
     identity_init: bool = True
     score_head: str = "concat"
     num_stages: int = 1
     stage_loss_weights: list[float] | None = None
-    attention: str = "edges"
     tube_k: int = 64
     group_k: int = 48
     tube_candidates: int | None = None
@@ -150,8 +129,7 @@ class TRNetConfig:
 
     def __post_init__(self) -> None:
         for name in ("feature_dim", "num_modes", "horizon", "d_model", "num_heads",
-                     "num_point_types", "neighbour_samples", "num_stages", "tube_k",
-                     "group_k"):
+                     "num_point_types", "num_stages", "tube_k", "group_k"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"TRNetConfig.{name}: expected a positive int, got {v!r}")
@@ -160,9 +138,6 @@ class TRNetConfig:
                                                  self.max_tube_points < 1):
             raise ValueError(f"TRNetConfig.max_tube_points: expected a positive int or None, got "
                              f"{self.max_tube_points!r}")
-        if self.attention not in ATTENTION_MODES:
-            raise ValueError(f"TRNetConfig.attention: expected one of {ATTENTION_MODES}, got "
-                             f"{self.attention!r}")
         if self.tube_candidates is not None and (
                 isinstance(self.tube_candidates, bool) or not isinstance(self.tube_candidates, int)
                 or self.tube_candidates < self.tube_k):
@@ -197,8 +172,8 @@ class TRNetConfig:
         if self.group_min_score >= 1:
             raise ValueError(f"TRNetConfig.group_min_score: expected a probability below 1, got "
                              f"{self.group_min_score!r}")
-        for name in ("use_tqsa", "use_pia", "predict_residual", "encode_proposal",
-                     "relative_neighbours", "tube_edge_features", "identity_init"):
+        for name in ("use_tqsa", "use_pia", "predict_residual", "tube_edge_features",
+                     "identity_init"):
             if not isinstance(getattr(self, name), bool):
                 raise ValueError(f"TRNetConfig.{name}: expected a bool, got "
                                  f"{getattr(self, name)!r}")
@@ -213,47 +188,13 @@ class TRNetConfig:
         return float(r[stage]) if isinstance(r, list) else float(r)
 
     def num_tube_candidates(self) -> int:
-        """``P`` of the dense mode."""
+        """``P`` of the exported graph."""
         return 2 * self.tube_k if self.tube_candidates is None else self.tube_candidates
 
     def num_group_candidates(self) -> int:
-        """``Q`` of the dense mode."""
+        """``Q`` of the exported graph."""
         return 2 * self.group_k if self.group_candidates is None else self.group_candidates
 
     def stage_loss_weight(self, stage: int) -> float:
         w = self.stage_loss_weights
         return 1.0 if w is None else float(w[stage])
-
-    # --- JSON --------------------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = "config") -> TRNetConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"{source}: unknown TRNetConfig fields {unknown}; known fields are "
-                             f"{sorted(known)}")
-        missing = [f.name for f in fields(cls)
-                   if f.default is dataclasses.MISSING and f.name not in d]
-        if missing:
-            raise ValueError(f"{source}: missing required TRNetConfig fields {missing}")
-        # A config written before a field existed meant that field's earlier behaviour.
-        return cls(**{**LEGACY_DEFAULTS, **d})
-
-    @classmethod
-    def load(cls, path: str | Path) -> TRNetConfig:
-        path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{path}: TRNet config file not found") from None
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON ({e})") from None
-        if not isinstance(d, dict):
-            raise ValueError(f"{path}: expected a JSON object, got {type(d).__name__}")
-        return cls.from_dict(d, source=str(path))

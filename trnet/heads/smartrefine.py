@@ -25,10 +25,8 @@ to rotating and translating the whole scene.
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
-from dataclasses import dataclass, field, fields
-from pathlib import Path
+from dataclasses import dataclass, field
 from typing import Any, NamedTuple
 
 import torch
@@ -36,17 +34,14 @@ import torch.nn.functional as Fn
 from einops import rearrange
 from torch import Tensor, nn
 
-from trnet.io.checkpoint import atomic_write_text, load_strict, load_tensors, save_tensors
+from trnet.heads.base import Head, HeadConfig, loss_targets, zero_padding
 from trnet.model.attention import GatedCrossAttention, mlp
-from trnet.model.frames import rotation, to_local
+from trnet.frames import rotation, to_local
 from trnet.model.stage import _rank_within
-from trnet.model.trnet import check_future, check_sizes, scatter_targets
+from trnet.model.trnet import scatter_targets
 from trnet.point_types import NUM_POINT_TYPES
 from trnet.types import Proposals, Refined, SceneContext
 
-WEIGHTS_NAME = "smartrefine.safetensors"
-CONFIG_NAME = "smartrefine_config.json"
-FORMAT = "trnet-smartrefine-head"
 # Float budget (elements) of one chunk of the context search.
 CHUNK_ELEMENTS = 1 << 19
 # Below this step length (metres) an anchor's heading falls back to the target's.
@@ -68,7 +63,7 @@ def _number(name: str, v: Any, lo: float = 0.0, lo_open: bool = False) -> float:
 
 
 @dataclass
-class SmartRefineConfig:
+class SmartRefineConfig(HeadConfig):
     """Configuration of a SmartRefine head.
 
     Required:
@@ -109,6 +104,8 @@ class SmartRefineConfig:
         num_point_types: size of the map point-type vocabulary (:mod:`trnet.point_types`).
         min_scale: lower bound added to the Laplace scale.
     """
+
+    head_type = "smartrefine"  # trnet_config.json's "head_type" (not a field: trnet.heads.base)
 
     feature_dim: int
     num_modes: int
@@ -175,39 +172,6 @@ class SmartRefineConfig:
 
     def iteration_radius_scale(self, i: int) -> float:
         return self.radius_factor * self.radius_decay ** i
-
-    # --- JSON --------------------------------------------------------------------------------
-    def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = "config") -> SmartRefineConfig:
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"{source}: unknown SmartRefineConfig fields {unknown}; known "
-                             f"fields are {sorted(known)}")
-        missing = [f.name for f in fields(cls)
-                   if f.default is dataclasses.MISSING and f.name not in d]
-        if missing:
-            raise ValueError(f"{source}: missing required SmartRefineConfig fields {missing}")
-        return cls(**d)
-
-    @classmethod
-    def load(cls, path: str | Path) -> SmartRefineConfig:
-        path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{path}: SmartRefine config file not found") from None
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON ({e})") from None
-        if not isinstance(d, dict):
-            raise ValueError(f"{path}: expected a JSON object, got {type(d).__name__}")
-        return cls.from_dict(d, source=str(path))
 
 
 # --------------------------------------------------------------------------------------------
@@ -350,20 +314,21 @@ class IterationOutput(NamedTuple):
     state: Tensor  # [T,M,d]
 
 
-class SmartRefine(nn.Module):
+class SmartRefine(Head):
     """SmartRefine's refiner as a trnet head; see the module docstring.
 
     ``forward(proposals, scene) -> SmartRefined`` (a :class:`~trnet.types.Refined` whose
     ``stages`` hold each iteration's output), ``loss(refined, future, future_mask)``,
-    ``save_pretrained(dir)`` / ``from_pretrained(dir)``.
+    ``save_pretrained(dir, provenance=None)`` / ``from_pretrained(dir)`` (head type
+    ``"smartrefine"``, the one checkpoint format of :class:`~trnet.heads.base.Head`).
     """
 
+    config_class = SmartRefineConfig
+    config: SmartRefineConfig
+
     def __init__(self, config: SmartRefineConfig) -> None:
-        super().__init__()
-        if not isinstance(config, SmartRefineConfig):
-            raise TypeError(f"SmartRefine(config): expected a SmartRefineConfig, got "
-                            f"{type(config).__name__}")
-        self.config = cfg = config
+        super().__init__(config)
+        cfg = config
         d, F = cfg.d_model, cfg.horizon
         self.ends = cfg.segment_ends()
         starts = [0] + [e + 1 for e in self.ends[:-1]]
@@ -398,12 +363,9 @@ class SmartRefine(nn.Module):
 
         am, tm = proposals.agent_mask, proposals.target_mask
         assert am is not None and tm is not None
-        # Zero every padded entry so that padding can never leak into a valid output.
-        traj = torch.where(am[..., None, None, None], proposals.trajectories, 0.0)
-        scores = torch.where(am[..., None], proposals.scores, 1.0 / M)
-        feats = torch.where(am[..., None, None], proposals.features, 0.0)
-        origins = torch.where(am[..., None], proposals.origins, 0.0)
-        headings = torch.where(am, proposals.headings, 0.0)
+        traj, scores, feats, origins, headings = zero_padding(
+            proposals.trajectories, proposals.scores, proposals.features, proposals.origins,
+            proposals.headings, am)
 
         b, n = tm.nonzero(as_tuple=True)  # the T targets
         T = b.numel()
@@ -484,20 +446,13 @@ class SmartRefine(nn.Module):
                              f"stages and quality), got {type(refined).__name__} with "
                              f"stages={None if refined.stages is None else len(refined.stages)}")
         p = refined.proposals
-        future_mask = check_future("SmartRefine.loss", refined, future, future_mask)
-        assert p.target_mask is not None and p.agent_mask is not None
-        use = p.target_mask & future_mask.bool().any(-1)
-        b, n = use.nonzero(as_tuple=True)
+        t = loss_targets("SmartRefine.loss", refined, future, future_mask)
         K = len(refined.stages)
-        if b.numel() == 0:
+        if t is None:
             zero = sum(s.trajectories.sum() * 0.0 + s.logits.sum() * 0.0 for s in refined.stages)
             zero = zero + quality.sum() * 0.0
             return {"total": zero, "reg": zero, "cls": zero, "quality": zero}
-        rot = rotation(torch.where(p.agent_mask, p.headings, 0.0)[b, n])
-        o = p.origins[b, n]
-        mask = future_mask[b, n].to(refined.trajectories.dtype)  # [T,F]
-        gt = to_local(torch.where(future_mask[b, n, :, None], future[b, n], 0.0), o, rot)
-        steps = mask.sum(-1).clamp_min(1)  # [T]
+        b, n, o, rot, mask, gt, steps = t
         ar = torch.arange(b.numel(), device=b.device)
 
         def ade_of(traj_scene: Tensor) -> tuple[Tensor, Tensor]:
@@ -532,30 +487,6 @@ class SmartRefine(nn.Module):
         out["quality"] = q_loss
         out["total"] = out["reg"] + out["cls"] + cfg.quality_weight * q_loss
         return out
-
-    # --- checkpoints -------------------------------------------------------------------------
-    def save_pretrained(self, directory: str | Path) -> Path:
-        """Write ``smartrefine.safetensors`` and ``smartrefine_config.json`` (atomically)."""
-        from trnet import __version__
-
-        directory = Path(directory)
-        atomic_write_text(directory / CONFIG_NAME, self.config.to_json() + "\n")
-        save_tensors(directory / WEIGHTS_NAME, self.state_dict(),
-                     metadata={"format": FORMAT, "trnet_version": __version__,
-                               "config": json.dumps(self.config.to_dict(), sort_keys=True)})
-        return directory
-
-    @classmethod
-    def from_pretrained(cls, directory: str | Path, map_location: str = "cpu") -> SmartRefine:
-        """Load a head written by :meth:`save_pretrained`, strictly."""
-        directory = Path(directory)
-        if not directory.is_dir():
-            raise FileNotFoundError(f"{directory}: not a directory holding {CONFIG_NAME} and "
-                                    f"{WEIGHTS_NAME}")
-        model = cls(SmartRefineConfig.load(directory / CONFIG_NAME))
-        weights = directory / WEIGHTS_NAME
-        load_strict(model, load_tensors(weights, device=map_location), str(weights))
-        return model.to(map_location)
 
     # --- internals ---------------------------------------------------------------------------
     def _iteration(self, i: int, y: Tensor, logits: Tensor, feat: Tensor, state: Tensor,
@@ -621,9 +552,6 @@ class SmartRefine(nn.Module):
         """The targets' outputs into ``[B,N,...]``; non-targets keep their proposals."""
         return SmartRefined(*scatter_targets(traj, scores, b, n, o, rot, y, scale, logits_t),
                             proposals)
-
-    def _check_sizes(self, p: Proposals) -> None:
-        check_sizes(p, self.config)
 
 
 def _merge(old: Tensor, new: Tensor, sel: Tensor, keep: Tensor) -> Tensor:

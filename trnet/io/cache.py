@@ -20,14 +20,14 @@ complete (:func:`trnet.atomic.building_dir`), so a build killed at any point lea
 cache (or none). Opening a cache checks every shard's size; the first read of a shard checks its
 sha256 (:mod:`trnet.shards`); a partial or mixed folder is refused with a
 :class:`~trnet.errors.DataError` naming it. Caches of the first format
-(``trnet-proposal-cache-v1``, no sizes or hashes) still open, unchecked, with a warning.
+(``trnet-proposal-cache-v1``, no sizes or hashes) are refused, naming the format found and the
+one expected: rebuild them with ``trnet cache``.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
-import warnings
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -46,7 +46,9 @@ from trnet.types import Proposals, SceneContext
 
 INDEX = "index.json"
 FORMAT = "trnet-proposal-cache-v2"
-LEGACY_FORMATS = ("trnet-proposal-cache-v1",)
+# Formats no longer read, with what they were (the error that refuses one says it).
+RETIRED_FORMATS = {"trnet-proposal-cache-v1": "the first cache format, which records no shard "
+                                              "sizes or hashes"}
 
 
 @dataclass(frozen=True)
@@ -136,24 +138,21 @@ class ProposalCache:
                                     "with `trnet cache`")
         self.index = index = sh.read_index(path, "a trnet proposal cache")
         fmt = index.get("format")
-        if fmt not in (FORMAT, *LEGACY_FORMATS):
-            raise DataError(f"{path}: expected format {FORMAT!r}, got {fmt!r}", path=path)
-        self.checked = fmt == FORMAT
+        if fmt != FORMAT:
+            why = (f" ({RETIRED_FORMATS[fmt]}; its reader is retired: rebuild the cache with "
+                   f"`trnet cache`)" if fmt in RETIRED_FORMATS else "")
+            raise DataError(f"{path}: format: expected {FORMAT!r}, got {fmt!r}{why}", path=path,
+                            reason="retired_format" if why else None)
         shard_list = sh.need(index, "shards", list, path)
         ids = sh.need(index, "scene_ids", list, path)
         for key in ("num_modes", "horizon", "feature_dim"):
             if shard_list:
                 sh.need(index, key, int, path)
-        if not self.checked:
-            warnings.warn(f"{self.directory}: a {fmt} cache records no shard sizes or hashes, "
-                          f"so a partial or mixed folder cannot be detected; rebuild it with "
-                          f"`trnet cache`", UserWarning, stacklevel=2)
         self._handles: dict[int, Any] = {}
         self._offsets: dict[int, tuple[Tensor, Tensor]] = {}
         self._where: list[tuple[int, int]] = []
         for s, shard in enumerate(shard_list):
-            if self.checked:
-                sh.check_entry(self.directory, shard, path, hash=False)
+            sh.check_entry(self.directory, shard, path, hash=False)
             n = shard.get("scenes") if isinstance(shard, dict) else None
             if not isinstance(n, int) or n < 0:
                 raise DataError(f"{path}: shards[{s}]['scenes']: expected a count >= 0, got "
@@ -170,17 +169,14 @@ class ProposalCache:
 
     @property
     def provenance(self) -> dict[str, Any]:
-        """What made this cache (:func:`trnet.provenance.cache_provenance`); empty for a v1
-        cache."""
+        """What made this cache (:func:`trnet.provenance.cache_provenance`)."""
         return dict(self.index.get("provenance") or {})
 
     @property
-    def fingerprint(self) -> str | None:
+    def fingerprint(self) -> str:
         """A sha256 over the shards' hashes and the scene ids: equal for two caches with the same
         content, different otherwise (pass it to :func:`trnet.train.fit` as
-        ``data_fingerprint``). ``None`` for a v1 cache, which records no hashes."""
-        if not self.checked:
-            return None
+        ``data_fingerprint``)."""
         doc = {"shards": [s["sha256"] for s in self.index["shards"]],
                "scene_ids": self.index["scene_ids"]}
         return hashlib.sha256(json.dumps(doc, sort_keys=True).encode()).hexdigest()
@@ -196,8 +192,7 @@ class ProposalCache:
         if s not in self._handles:
             entry = self.index["shards"][s]
             path = self.directory / entry["file"]
-            if self.checked:
-                sh.check_entry(self.directory, entry, self.directory / INDEX, hash=True)
+            sh.check_entry(self.directory, entry, self.directory / INDEX, hash=True)
             try:
                 f = safe_open(str(path), framework="pt")
                 offsets = (f.get_tensor("agent_offsets"), f.get_tensor("point_offsets"))

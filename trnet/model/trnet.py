@@ -20,32 +20,33 @@ equivariant to rotating and translating the whole scene.
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
-from typing import Any
 
 import torch
 import torch.nn.functional as Fn
 from torch import Tensor, nn
 
 from trnet.config import TRNetConfig
-from trnet.io.checkpoint import WEIGHTS_NAME, load_strict, read_head, save_head
-from trnet.model.frames import rotation, to_local, to_scene
-from trnet.model.stage import RefinementStage, target_bytes
+from trnet.heads.base import Head, loss_targets, zero_padding
+from trnet.frames import rotation, to_local, to_scene
+from trnet.model.stage import RefinementStage, SlotSizes, target_bytes
 from trnet.types import Proposals, Refined, SceneContext
 
 
-class TRNet(nn.Module):
+class TRNet(Head):
     """The refinement head. ``forward(proposals, scene) -> Refined``; see the module docstring.
 
     ``num_stages`` :class:`RefinementStage` s run in turn (``self.stages``); stage ``k`` takes
     stage ``k-1``'s refined trajectories and scores, detached, with the first stage's features.
+    Head type ``"trnet"``: ``save_pretrained`` / ``from_pretrained`` are
+    :class:`~trnet.heads.base.Head`'s (one checkpoint format for every head).
     """
 
+    config_class = TRNetConfig
+    config: TRNetConfig
+
     def __init__(self, config: TRNetConfig) -> None:
-        super().__init__()
-        if not isinstance(config, TRNetConfig):
-            raise TypeError(f"TRNet(config): expected a TRNetConfig, got {type(config).__name__}")
-        self.config = cfg = config
+        super().__init__(config)
+        cfg = config
         self.stages = nn.ModuleList(RefinementStage(cfg, cfg.stage_tube_radius(k))
                                     for k in range(cfg.num_stages))
 
@@ -109,21 +110,13 @@ class TRNet(nn.Module):
 
     def _stage_loss(self, refined: Refined, future: Tensor, future_mask: Tensor | None
                     ) -> dict[str, Tensor]:
-        p = refined.proposals
-        future_mask = check_future("TRNet.loss", refined, future, future_mask)
-        assert p.target_mask is not None
-        use = p.target_mask & future_mask.bool().any(-1)
-        b, n = use.nonzero(as_tuple=True)
-        if b.numel() == 0:
+        t = loss_targets("TRNet.loss", refined, future, future_mask)
+        if t is None:
             zero = refined.trajectories.sum() * 0.0 + refined.logits.sum() * 0.0
             return {"total": zero, "reg": zero, "cls": zero}
-        rot = rotation(torch.where(p.agent_mask, p.headings, 0.0)[b, n])
-        o = p.origins[b, n]
-        mask = future_mask[b, n].to(refined.trajectories.dtype)  # [T,F]
-        gt = to_local(torch.where(future_mask[b, n, :, None], future[b, n], 0.0), o, rot)
-        loc = to_local(refined.trajectories[b, n], o, rot)  # [T,M,F,2]
+        b, n, mask, gt, steps = t.b, t.n, t.mask, t.gt, t.steps
+        loc = to_local(refined.trajectories[b, n], t.o, t.rot)  # [T,M,F,2]
         scale = refined.scales[b, n]
-        steps = mask.sum(-1).clamp_min(1)
         ade = ((loc - gt[:, None]).norm(dim=-1) * mask[:, None]).sum(-1) / steps[:, None]
         best = ade.argmin(-1)  # [T]
         ar = torch.arange(b.numel(), device=b.device)
@@ -133,70 +126,42 @@ class TRNet(nn.Module):
         cls = Fn.cross_entropy(refined.logits[b, n], best)
         return {"total": reg + cls, "reg": reg, "cls": cls}
 
-    # --- construction helpers ---------------------------------------------------------------
-    def save_pretrained(self, directory: str | Path, provenance: dict | None = None) -> Path:
-        """Write ``trnet.safetensors`` and ``trnet_config.json`` into ``directory`` (see
-        :mod:`trnet.checkpoint`); ``provenance`` records what the head was trained on."""
-        return save_head(self, directory, provenance=provenance)
-
-    @classmethod
-    def from_pretrained(cls, directory: str | Path, map_location: str = "cpu") -> TRNet:
-        """Load a head written by :meth:`save_pretrained`, strictly: its content hash, its two
-        configs and its keys are checked (:func:`trnet.checkpoint.read_head`)."""
-        files = read_head(directory, map_location=map_location)
-        model = cls(files.config)
-        load_strict(model, upgrade_state_dict(files.state), str(Path(directory) / WEIGHTS_NAME))
-        return model.to(map_location)
-
     # --- internals ---------------------------------------------------------------------------
-    def target_chunk(self, num_agents: int, num_points: int) -> int | None:
-        """How many targets one chunk refines under ``memory_budget_mb`` (``None``: all)."""
+    def target_chunk(self, num_agents: int, num_points: int, slots: SlotSizes | None = None
+                     ) -> int | None:
+        """How many targets one chunk refines under ``memory_budget_mb`` (``None``: all): half
+        the budget for the neighbour search (``slots`` None), half for the attention over a
+        neighbourhood of those slot counts (:func:`~trnet.model.stage.target_bytes`)."""
         budget = self.config.memory_budget_mb
         if budget is None:
             return None
-        per_target = target_bytes(self.config, num_agents, num_points)
-        return max(1, int(budget * 2**20 // per_target))
+        per_target = target_bytes(self.config, num_agents, num_points, slots)
+        return max(1, int(budget * 2**19 // per_target))
 
     def _refine_in_chunks(self, stage: RefinementStage, traj: Tensor, scores: Tensor,
                           feats: Tensor, headings: Tensor, am: Tensor, b_idx: Tensor,
                           n_idx: Tensor, o: Tensor, rot: Tensor, scene: SceneContext
                           ) -> tuple[Tensor, Tensor, Tensor]:
-        """``stage`` on the ``T`` targets, ``target_chunk`` at a time. Exact: within a stage a
-        target's output depends on every agent's input, never on another target's output."""
-        T = b_idx.shape[0]
-        chunk = self.target_chunk(traj.shape[1], scene.num_points)
-        if chunk is None or T <= chunk:
+        """``stage`` on the ``T`` targets: the neighbour search ``target_chunk`` targets at a
+        time, then the attention in chunks sized by the slot counts that search found. Exact:
+        within a stage a target's output depends on every agent's input, never on another
+        target's output."""
+        T, N, L = b_idx.shape[0], traj.shape[1], scene.num_points
+        chunk = self.target_chunk(N, L)
+        if chunk is None or T == 0:
             return stage(traj, scores, feats, headings, am, b_idx, n_idx, o, rot, scene)
-        parts = [stage(traj, scores, feats, headings, am, b_idx[i:i + chunk],
-                       n_idx[i:i + chunk], o[i:i + chunk], rot[i:i + chunk], scene)
-                 for i in range(0, T, chunk)]
+        parts = []
+        for i in range(0, T, chunk):
+            rows = slice(i, i + chunk)
+            nb = stage.neighbourhood(traj, scores, am, b_idx[rows], n_idx[rows], o[rows], scene)
+            sub = self.target_chunk(N, L, nb.sizes())
+            assert sub is not None
+            for j in range(0, b_idx[rows].shape[0], sub):
+                part = slice(i + j, i + j + sub)
+                parts.append(stage(traj, scores, feats, headings, am, b_idx[part], n_idx[part],
+                                   o[part], rot[part], scene, nb=nb.rows(j, j + sub)))
         loc, scale, logits = (torch.cat(x, 0) for x in zip(*parts))
         return loc, scale, logits
-
-    def _check_sizes(self, p: Proposals) -> None:
-        check_sizes(p, self.config)
-
-
-def check_sizes(p: Proposals, cfg: Any) -> None:
-    """``p``'s D, M and F against a head config's ``feature_dim``, ``num_modes``, ``horizon``."""
-    for name, got, want in (("features.shape[-1] (D)", p.feature_dim, cfg.feature_dim),
-                            ("trajectories.shape[2] (M)", p.num_modes, cfg.num_modes),
-                            ("trajectories.shape[3] (F)", p.horizon, cfg.horizon)):
-        if got != want:
-            raise ValueError(f"Proposals.{name}: expected {want} (from "
-                             f"{type(cfg).__name__}), got {got}")
-
-
-def zero_padding(trajectories: Tensor, scores: Tensor, features: Tensor, origins: Tensor,
-                 headings: Tensor, agent_mask: Tensor) -> tuple[Tensor, ...]:
-    """Every padded agent's entries (``agent_mask [B,N]`` false) zeroed, its scores uniform, so
-    that padding can never leak into a valid output (it may hold anything, NaN included)."""
-    am = agent_mask
-    M = trajectories.shape[2]
-    return (torch.where(am[..., None, None, None], trajectories, 0.0),
-            torch.where(am[..., None], scores, 1.0 / M),
-            torch.where(am[..., None, None], features, 0.0),
-            torch.where(am[..., None], origins, 0.0), torch.where(am, headings, 0.0))
 
 
 def scatter_targets(traj: Tensor, scores: Tensor, b: Tensor, n: Tensor, o: Tensor, rot: Tensor,
@@ -214,35 +179,6 @@ def scatter_targets(traj: Tensor, scores: Tensor, b: Tensor, n: Tensor, o: Tenso
     out_scores = scores.clone()
     out_scores[b, n] = logits_t.softmax(-1)
     return out_traj, out_scale, logits, out_scores
-
-
-def check_future(who: str, refined: Refined, future: Tensor, future_mask: Tensor | None
-                 ) -> Tensor:
-    """Check ``future [B,N,F,2]`` and ``future_mask [B,N,F]`` against ``refined``; returns the
-    mask (all True when ``None``)."""
-    B, N, _, F, _ = refined.trajectories.shape
-    if future.shape != (B, N, F, 2):
-        raise ValueError(f"{who}(future): expected shape {[B, N, F, 2]}, got "
-                         f"{list(future.shape)}")
-    if future_mask is None:
-        return torch.ones(B, N, F, dtype=torch.bool, device=future.device)
-    if future_mask.shape != (B, N, F):
-        raise ValueError(f"{who}(future_mask): expected shape {[B, N, F]}, got "
-                         f"{list(future_mask.shape)}")
-    return future_mask
-
-
-def upgrade_state_dict(state: dict[str, Tensor]) -> dict[str, Tensor]:
-    """Heads saved before the cascade kept the one stage's layers at the top level (and the
-    concat classifier as ``cls_head.<i>``): map them to ``stages.0.`` (``cls_head.net.<i>``)."""
-    if any(k.startswith("stages.") for k in state):
-        return state
-    out = {}
-    for k, v in state.items():
-        if k.startswith("cls_head.") and not k.startswith("cls_head.net."):
-            k = "cls_head.net." + k[len("cls_head."):]
-        out["stages.0." + k] = v
-    return out
 
 
 def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:

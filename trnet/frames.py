@@ -1,5 +1,6 @@
-"""Frames: each target refines in its own frame (origin at its current position, +x along its
-heading). ``local = (p - origin) @ R`` and ``p = local @ R.mT + origin``."""
+"""The frame convention: each target refines in its own frame (origin at its current position,
++x along its heading). ``local = (p - origin) @ R`` and ``p = local @ R.mT + origin``. Also
+importable from :mod:`trnet.model`."""
 
 from __future__ import annotations
 
