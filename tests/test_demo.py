@@ -2,6 +2,7 @@
 held-out sequences by default, the simulated set with --sim."""
 
 import json
+import sys
 from pathlib import Path
 
 import pytest
@@ -14,14 +15,27 @@ ASSETS = Path(trnet.__file__).parent / "assets"
 
 
 def _check_picture(out: Path, r: dict) -> None:
+    """The picture's panels follow the stated rule: the largest improvement and the median of
+    the visible improvements, then the same for degradations (or a note that a group is
+    empty)."""
     png = (out / "demo.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000
-    labels = [p["label"] for p in r["panels"]]
-    assert labels[:2] == ["first held-out target #1", "first held-out target #2"]
-    assert labels[2] == "largest improvement"
-    assert labels[3] in ("largest degradation", "smallest improvement (no target got worse)")
-    gain, loss = r["panels"][2]["minFDE_change_m"], r["panels"][3]["minFDE_change_m"]
-    assert gain <= loss
+    assert r["picture"] == str(out / "demo.png")
+    panels = r["panels"]
+    labels = [p["label"] for p in panels]
+    gains = [p for p in panels if "improvement" in p["label"]]
+    losses = [p for p in panels if "degradation" in p["label"]]
+    assert labels.index(gains[0]["label"]) < labels.index(losses[0]["label"])  # gains on top
+    for group, sign in ((gains, -1), (losses, 1)):
+        if group[0]["scene"] is None:
+            assert group[0]["label"].startswith("no target with a")
+            continue
+        assert group[0]["label"] in ("largest improvement", "largest degradation")
+        changes = [p["minFDE_change_m"] for p in group]
+        assert all(c * sign > demo.VISIBLE for c in changes)
+        assert abs(changes[0]) >= max(abs(c) for c in changes)  # the extreme comes first
+        if len(group) > 1:
+            assert group[1]["label"].startswith("median ")
 
 
 def test_demo_runs_on_the_bundled_real_scenes(tmp_path, capsys):
@@ -31,7 +45,13 @@ def test_demo_runs_on_the_bundled_real_scenes(tmp_path, capsys):
     r = json.loads((tmp_path / "results.json").read_text())
     scenes, _ = load_compact(ASSETS / "av1" / "heldout.safetensors")
     assert r["data"] == "av1" and r["num_samples"] == len(scenes) == 300
+    # the demo's numbers: minFDE6 2.035 -> 1.928 m, -5.3%
+    assert round(r["first_stage"]["minFDE"], 3) == 2.035
+    assert round(r["refined"]["minFDE"], 3) == 1.928
+    assert round(r["paired"]["minFDE"]["change"] * 100, 1) == -5.3
     _check_picture(tmp_path, r)
+    assert [p["label"] for p in r["panels"]][::2] == ["largest improvement",
+                                                       "largest degradation"]
 
 
 def test_the_bundled_real_scenes_are_the_first_held_out_ones(shared_data):
@@ -52,6 +72,7 @@ def test_the_bundled_real_scenes_are_the_first_held_out_ones(shared_data):
         assert np.abs(a.positions[a.valid] - b.positions[b.valid]).max() <= 1e-4
         assert sum(map(len, a.map_polylines)) == sum(map(len, b.map_polylines))
     import torch
+
     from trnet.adapters.hivt import load_first_stage
 
     first = load_first_stage(ASSETS / "hivt" / "first_stage")
@@ -81,6 +102,35 @@ def test_demo_sim_runs_on_the_bundled_simulated_scenes(tmp_path, capsys):
     assert r["data"] == "simulated"
     assert r["num_samples"] == sum(len(s.target_indices) for s in held)
     _check_picture(tmp_path, r)
+
+
+def test_demo_headline_carries_the_gain_and_its_interval():
+    result = {"k": 6, "num_samples": 300, "first_stage": {"minFDE": 2.0353},
+              "refined": {"minFDE": 1.9276},
+              "paired": {"minFDE": {"change": -0.053, "ci": [-0.0838, -0.0206],
+                                    "p_no_gain": 0.0006}}}
+    text = demo.headline(result)
+    assert text == ("minFDE6 2.035 m → 1.928 m (-5.3%, paired bootstrap 95% CI [-8.4%, -2.1%], "
+                    "P(no gain) 0.001) over 300 held-out targets")
+
+
+def test_demo_without_matplotlib_says_so_before_the_evaluation(tmp_path, capsys, monkeypatch):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # as if trnet[viz] were not installed
+    assert "pip install 'trnet[viz]'" in demo.picture_unavailable()
+
+    class Stop(Exception):
+        pass
+
+    def evaluation(*args, **kwargs):
+        printed = capsys.readouterr().out
+        assert "trnet demo: no demo.png: the picture needs matplotlib: pip install " \
+               "'trnet[viz]'; the table and results.json only" in printed
+        assert kwargs["on_batch"] is None  # nothing is collected for a picture
+        raise Stop
+
+    monkeypatch.setattr(demo.ev, "evaluate_two_stage", evaluation)
+    with pytest.raises(Stop):
+        demo.run(tmp_path / "out", sim=True, progress=False)
 
 
 def test_demo_train_needs_sim(tmp_path):

@@ -148,3 +148,51 @@ def test_twostage_from_pretrained_round_trip(tmp_path):
     again = TwoStage.from_pretrained(tmp_path, model.predictor, adapter=toy_adapter).eval()
     batch = toy_batch()
     assert torch.equal(model(batch).trajectories, again(batch).trajectories)
+
+
+def test_loss_on_a_batch_without_targets_says_to_pass_targets():
+    # the README's plain-function adapter: fine for inference, but the loss needs the truth
+    model = TRNet.wrap(ToyPredictor(), adapter=toy_adapter, config=cfg())
+    batch = toy_batch()
+    out = model(batch)
+    with pytest.raises(ValueError, match=r"TwoStage.loss\(refined, batch\): .*"
+                       r"CallableAdapter\(fn, targets=targets\).*future \[B,N,F,2\], "
+                       r"future_mask \[B,N,F\]"):
+        model.loss(out, batch)
+    with pytest.raises(ValueError, match="got neither"):
+        model.loss(out)
+    model.loss(out, future=batch["future"])  # the truth given directly needs no targets
+
+
+def test_evaluate_without_targets_says_to_pass_targets_before_running():
+    from trnet import evaluate
+
+    calls = []
+
+    def counting_adapter(predictor, batch):
+        calls.append(1)
+        return toy_adapter(predictor, batch)
+
+    model = TRNet.wrap(ToyPredictor(), adapter=counting_adapter, config=cfg())
+    with pytest.raises(ValueError, match=r"trnet.evaluate: expected an adapter with "
+                       r"targets\(batch\).*CallableAdapter\(fn, targets=targets\)"):
+        evaluate(model, [toy_batch(), toy_batch(seed=1)])
+    assert not calls  # refused before any batch ran
+
+    hook = HookAdapter("decoder.0", lambda b, o, c: toy_adapter(ToyPredictor(), b))
+    model = TRNet.wrap(ToyPredictor(), adapter=hook, config=cfg())
+    with pytest.raises(ValueError, match=r"HookAdapter\(\.\.\., targets=targets\)"):
+        evaluate(model, [toy_batch()])
+
+    class Mine:
+        def __call__(self, predictor, batch):
+            return toy_adapter(predictor, batch)
+
+    model = TRNet.wrap(ToyPredictor(), adapter=Mine(), config=cfg())
+    with pytest.raises(ValueError, match=r"give Mine a targets\(batch\) method"):
+        evaluate(model, [toy_batch()])
+
+    model = TRNet.wrap(ToyPredictor(), adapter=CallableAdapter(toy_adapter, toy_targets),
+                       config=cfg())
+    r = evaluate(model, [toy_batch(), toy_batch(seed=1)])
+    assert r["num_samples"] == 12

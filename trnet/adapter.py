@@ -58,7 +58,9 @@ class CallableAdapter:
 
     Args:
         fn: the function.
-        targets: optional ``targets(batch) -> (future, future_mask)`` for training.
+        targets: ``targets(batch) -> (future [B,N,F,2], future_mask [B,N,F])``, the ground truth
+            in the proposals' scene frame; needed by :func:`trnet.evaluate` and by
+            :meth:`trnet.TwoStage.loss` on a batch (optional for inference).
     """
 
     def __init__(self, fn: Callable[[nn.Module, Any], AdapterOutput],
@@ -114,9 +116,35 @@ class HookAdapter:
         finally:
             handle.remove()
         if not captured:
-            raise RuntimeError(
-                f"HookAdapter: submodule {self.module_name!r} was not called during the forward pass")
+            raise RuntimeError(f"HookAdapter: submodule {self.module_name!r} was not called "
+                               "during the forward pass")
         return _check_output(self.build(batch, output, captured[-1]), type(self).__name__)
+
+
+TARGETS_RETURN = ("(future [B,N,F,2], future_mask [B,N,F]): the ground truth in the same scene "
+                  "frame and [B,N] layout as the proposals")
+
+
+def targets_of(adapter: Any, where: str) -> Callable[[Any], tuple[Tensor, Tensor]]:
+    """The adapter's ``targets(batch)``, or a ``ValueError`` for ``where`` (the caller, e.g.
+    ``"trnet.evaluate"``) saying how to give one: ``CallableAdapter(fn, targets=...)`` for a
+    plain function, ``HookAdapter(..., targets=...)``, or a ``targets`` method on an adapter
+    class."""
+    targets = getattr(adapter, "targets", None)
+    if callable(targets):
+        return targets
+    if isinstance(adapter, CallableAdapter):
+        how = (f"wrap your function as CallableAdapter(fn, targets=targets), where "
+               f"targets(batch) returns {TARGETS_RETURN}")
+    elif isinstance(adapter, HookAdapter):
+        how = (f"pass HookAdapter(..., targets=targets), where targets(batch) returns "
+               f"{TARGETS_RETURN}")
+    else:
+        how = (f"give {type(adapter).__name__} a targets(batch) method returning "
+               f"{TARGETS_RETURN}, or wrap a plain function as CallableAdapter(fn, "
+               "targets=targets)")
+    raise ValueError(f"{where}: expected an adapter with targets(batch) for the ground truth, "
+                     f"got {adapter!r} without one; {how}")
 
 
 def _check_output(out: Any, who: str) -> AdapterOutput:
@@ -171,10 +199,26 @@ class FirstStage:
         self.predictor, self.adapter, self.make_batch = predictor, adapter, make_batch
 
 
+def check_adapter_name(name: str) -> None:
+    """``ValueError`` unless ``name`` is a bundled first stage (:data:`BUNDLED`) or has the
+    form ``MODULE:CALLABLE`` (only checked for its form here: importing it is
+    :func:`load_first_stage`'s job)."""
+    if ":" in name:
+        module, _, fn = name.partition(":")
+        if module and fn:
+            return
+        raise ValueError(f"--adapter {name}: expected MODULE:CALLABLE with both parts, e.g. "
+                         "mypackage.stage:load (CALLABLE(weights_dir) -> trnet.FirstStage)")
+    if name not in BUNDLED:
+        raise ValueError(f"unknown adapter {name}; bundled: {', '.join(sorted(BUNDLED))}; or "
+                         "MODULE:CALLABLE (CALLABLE(weights_dir) -> trnet.FirstStage)")
+
+
 def load_first_stage(name: str, directory: str | Path | None) -> FirstStage:
     """A first stage by name: a bundled one (:data:`BUNDLED`), or your own as an import
     path ``"package.module:function"``, where ``function(directory) -> FirstStage`` builds it
     from its weights folder (``directory``, ``None`` when no ``--weights`` was given)."""
+    check_adapter_name(name)
     if ":" in name:
         module, _, fn = name.partition(":")
         try:
@@ -188,9 +232,6 @@ def load_first_stage(name: str, directory: str | Path | None) -> FirstStage:
             raise TypeError(f"--adapter {name}: expected {fn}(weights_dir) to return a "
                             f"trnet.FirstStage, got {type(first).__name__}")
         return first
-    if name not in BUNDLED:
-        raise ValueError(f"unknown adapter {name}; bundled: {', '.join(sorted(BUNDLED))}; or "
-                         "MODULE:CALLABLE (CALLABLE(weights_dir) -> trnet.FirstStage)")
     module, _, fn = BUNDLED[name]
     try:
         loader = getattr(importlib.import_module(module), fn)

@@ -16,7 +16,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from trnet.adapter import Adapter, resolve_adapter
+from trnet.adapter import Adapter, resolve_adapter, targets_of
 from trnet.config import TRNetConfig
 from trnet.model.trnet import TRNet
 from trnet.types import Proposals, Refined, SceneContext
@@ -87,11 +87,11 @@ class TwoStage(nn.Module):
         understands.
         """
         if future is None:
-            targets = getattr(self.adapter, "targets", None)
-            if targets is None or batch is None:
+            if batch is None:
                 raise ValueError("TwoStage.loss: expected future=[B,N,F,2] (and future_mask), or "
-                                 "a batch and an adapter with a targets(batch) method")
-            future, future_mask = targets(batch)
+                                 "a batch and an adapter with a targets(batch) method, got "
+                                 "neither")
+            future, future_mask = targets_of(self.adapter, "TwoStage.loss(refined, batch)")(batch)
         out = self.trnet.loss(refined, future, future_mask)
         first = refined.proposals.first_stage_loss
         if not self.frozen and first is not None:

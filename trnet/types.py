@@ -19,6 +19,17 @@ from torch import Tensor
 
 # A target's first future waypoint is at most one step away: 50 m covers 100 m/s at 2 Hz.
 MAX_FIRST_STEP = 50.0
+# The agent-frame check (Proposals.validate, see _frame_evidence). An agent tells a trajectory in
+# the scene frame from one relative to its own origin when its origin lies more than
+# FRAME_SEPARATION metres (plus two of its steps) from the scene origin, and a rotated one from
+# an unrotated one when it moves FRAME_MIN_MOTION metres over the first third of the horizon
+# (slower agents show no direction) on a heading more than 60 degrees from +x. The batch is
+# refused when at least FRAME_MIN_AGENTS agents, and more than half of those that tell, fail.
+FRAME_SEPARATION = 5.0
+FRAME_MIN_MOTION = 2.0
+FRAME_MIN_AGENTS = 2
+_COS_60 = 0.5
+_TAN_30 = math.tan(math.radians(30))
 SCORE_SUM_TOLERANCE = 1e-3
 FLOAT_DTYPES = (torch.float32, torch.float64)  # what Proposals and SceneContext may hold
 
@@ -79,6 +90,12 @@ class Proposals:
         target_mask: ``[B,N]`` bool, the agents to refine; default ``agent_mask``.
         first_stage_loss: optional scalar, the first stage's own training loss, reported by the
             adapter so that end-to-end training can add it (the paper's ``L_total``).
+        history: optional ``[B,N,P,2]`` float, each agent's observed past positions in the scene
+            frame (oldest first, the last at or near ``origins``). TRNet does not use it; where an
+            adapter gives it, the frame check compares each agent's predicted direction with its
+            observed one instead of with its heading.
+        history_mask: optional ``[B,N,P]`` bool, the observed steps of ``history``; default all
+            True when ``history`` is given.
     """
 
     trajectories: Tensor
@@ -89,8 +106,14 @@ class Proposals:
     agent_mask: Tensor | None = None
     target_mask: Tensor | None = None
     first_stage_loss: Tensor | None = field(default=None, compare=False)
+    history: Tensor | None = field(default=None, compare=False, repr=False)
+    history_mask: Tensor | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
+        if (self.history is not None and self.history_mask is None
+                and isinstance(self.history, Tensor)):
+            object.__setattr__(self, "history_mask", torch.ones(
+                self.history.shape[:-1], dtype=torch.bool, device=self.history.device))
         if self.agent_mask is None and isinstance(self.trajectories, Tensor):
             object.__setattr__(
                 self,
@@ -124,13 +147,31 @@ class Proposals:
 
     # --- checks ------------------------------------------------------------------------------
     def validate(self, dtype: torch.dtype | None = None,
-                 max_first_step: float | None = MAX_FIRST_STEP) -> Proposals:
+                 max_first_step: float | None = MAX_FIRST_STEP,
+                 check_frames: bool | None = None) -> Proposals:
         """Raise ``ValueError`` naming the field, the expected and the actual value.
 
-        Frame checks (the mistakes that otherwise only make training worse): headings must lie
-        in [-2π, 2π] (degrees are refused), and each target's first waypoint must lie within
-        ``max_first_step`` metres of its origin (trajectories in the agent's own frame, or
-        relative to it, are refused); ``max_first_step=None`` skips the second check.
+        Frame checks (the mistakes that otherwise only make training worse, silently):
+
+        * headings must lie in [-2π, 2π] (degrees are refused);
+        * each target's first waypoint must lie within ``max_first_step`` metres of its origin;
+          ``max_first_step=None`` skips this check;
+        * with ``check_frames`` (default ``None``: on, unless ``max_first_step=None`` opts out
+          of the checks on trajectories as before), every agent, target or not, must look like
+          it is in the scene frame: trajectories given in each agent's own frame (relative to its
+          origin and rotated to its heading), relative to its origin only, or translated but not
+          rotated are refused, with the fix (``trnet.model.to_scene``) in the message. This
+          catches what the first-step check cannot, e.g. Argoverse 1 batches whose only target
+          sits at the batch origin. The evidence: agents more than :data:`FRAME_SEPARATION`
+          metres from the scene origin whose trajectories extrapolate back to ``(0, 0)`` rather
+          than to their origins, and agents moving at least :data:`FRAME_MIN_MOTION` metres on a
+          heading far from +x (or, with ``history``, an observed direction far from +x) whose
+          trajectories head along +x. Slow agents, agents near the scene origin and all-zero
+          (placeholder) rows never count. The batch is refused when at least
+          :data:`FRAME_MIN_AGENTS` agents fail one test and they are more than half of the
+          agents that can tell; a few odd agents (one reversing, one with a noisy heading) never
+          are. Correct proposals pass in any scene frame: the evidence does not change when the
+          whole batch is rotated or translated together.
 
         Dtype rule: the float fields are all float32 or all float64 (half precision, float16 or
         bfloat16, is refused: cast with ``.float()``); with ``dtype`` (a model's parameter
@@ -150,6 +191,10 @@ class Proposals:
         _check_shape("Proposals.headings", self.headings, [B, N], "float")
         _check_shape("Proposals.agent_mask", self.agent_mask, [B, N], "bool")
         _check_shape("Proposals.target_mask", self.target_mask, [B, N], "bool")
+        if self.history is not None:
+            _check_shape("Proposals.history", self.history, [B, N, None, 2], "float")
+            _check_shape("Proposals.history_mask", self.history_mask,
+                         [B, N, self.history.shape[2]], "bool")
         self._check_dtypes(dtype)
         assert self.agent_mask is not None and self.target_mask is not None
         if M < 1 or F < 1:
@@ -164,7 +209,12 @@ class Proposals:
         _check_finite("Proposals.features", self.features, valid)
         _check_finite("Proposals.origins", self.origins, valid)
         _check_finite("Proposals.headings", self.headings, valid)
+        if self.history is not None:
+            assert self.history_mask is not None
+            _check_finite("Proposals.history", self.history, self.history_mask & valid[..., None])
         self._check_frames(max_first_step)
+        if check_frames or (check_frames is None and max_first_step is not None):
+            self._check_agent_frames()
         s = self.scores.detach()[valid]
         if s.numel():
             lo, hi = float(s.min()), float(s.max())
@@ -195,13 +245,64 @@ class Proposals:
             _fail("Proposals.trajectories", f"each target's first waypoint within "
                   f"{max_first_step:g} m of its origin (max_first_step)",
                   f"a first waypoint {worst:.4g} m away",
-                  "trajectories must be in the scene frame, like origins; agent-frame or "
-                  "origin-relative trajectories need to_scene first (or pass a larger "
-                  "max_first_step for very coarse time steps)")
+                  "trajectories must be in the scene frame, like origins; move agent-frame "
+                  "trajectories there with trnet.model.to_scene(traj, origins, "
+                  "trnet.model.rotation(headings)), one row per agent, and add the origins to "
+                  "origin-relative ones (or pass a larger max_first_step for very coarse time "
+                  "steps)")
+
+    def _check_agent_frames(self) -> None:
+        assert self.agent_mask is not None
+        if self.horizon < 2:
+            return  # one waypoint: neither a step nor a direction to compare
+        ev = _frame_evidence(self.trajectories.detach(), self.origins.detach(),
+                             self.headings.detach(), self.agent_mask,
+                             None if self.history is None else self.history.detach(),
+                             self.history_mask)
+        counts = torch.stack([ev[k].sum() for k in ("pos_tell", "pos_bad", "dir_tell",
+                                                    "dir_bad")]).tolist()  # one sync
+        pos_tell, pos_bad, dir_tell, dir_bad = (int(c) for c in counts)
+        pos = pos_bad >= FRAME_MIN_AGENTS and 2 * pos_bad > pos_tell
+        rot = dir_bad >= FRAME_MIN_AGENTS and 2 * dir_bad > dir_tell
+        if not (pos or rot):
+            return
+        if pos:
+            b, n = (int(i) for i in ev["pos_bad"].nonzero()[0])
+            o, p0 = self.origins[b, n].tolist(), ev["start"][b, n].tolist()
+            actual = (f"{pos_bad} of the {pos_tell} agents far enough from the scene origin to "
+                      f"tell with trajectories that start at (0, 0) instead of at their origins "
+                      f"(first: scene {b}, agent {n}, origin ({o[0]:.1f}, {o[1]:.1f}), "
+                      f"trajectory extrapolated back to ({p0[0]:.1f}, {p0[1]:.1f}))")
+        else:
+            b, n = (int(i) for i in ev["dir_bad"].nonzero()[0])
+            ref, d = ev["reference"][b, n], ev["direction"][b, n]
+            src = "observed direction" if ev["observed"][b, n] else "heading"
+            actual = (f"{dir_bad} of the {dir_tell} moving agents whose {src} is far from +x "
+                      f"with trajectories that head along +x instead (first: scene {b}, agent "
+                      f"{n}, {src} {float(torch.atan2(ref[1], ref[0])):.2f} rad, trajectory "
+                      f"direction {float(torch.atan2(d[1], d[0])):.2f} rad)")
+        if pos and rot:
+            hint = ("they look like each agent's own frame (origin at the agent, +x along its "
+                    "heading): move them into the scene frame with trnet.model.to_scene(traj, "
+                    "origins, trnet.model.rotation(headings)), one row per agent (flatten B and "
+                    "N first)")
+        elif pos:
+            hint = ("they look relative to each agent's origin: add the origins "
+                    "(traj + origins[:, :, None, None]) if they are already in the scene's axes, "
+                    "or use trnet.model.to_scene(traj, origins, trnet.model.rotation(headings)) "
+                    "(one row per agent) if they are in the agent's own frame")
+        else:
+            hint = ("they look translated but not rotated (the agent's own axes, +x along its "
+                    "heading): rotate them with trnet.model.to_scene(traj - origins[:, :, None, "
+                    "None], origins, trnet.model.rotation(headings)), one row per agent")
+        _fail("Proposals.trajectories", "every agent's trajectories in the scene frame, like its "
+              "origin and heading", actual,
+              hint + "; validate(check_frames=False) skips this check")
 
     def _check_dtypes(self, dtype: torch.dtype | None) -> None:
         want = self.trajectories.dtype if dtype is None else dtype
-        for name in ("trajectories", "scores", "features", "origins", "headings"):
+        names = ("trajectories", "scores", "features", "origins", "headings")
+        for name in names + (("history",) if self.history is not None else ()):
             got = getattr(self, name).dtype
             if got not in FLOAT_DTYPES:
                 _fail(f"Proposals.{name}", "float32 or float64", got,
@@ -231,13 +332,16 @@ class Proposals:
         origins: Sequence[Tensor],
         headings: Sequence[Tensor],
         target_mask: Sequence[Tensor] | None = None,
+        history: Sequence[Tensor] | None = None,
+        history_mask: Sequence[Tensor] | None = None,
     ) -> Proposals:
         """Pad unbatched per-scene tensors of varying ``N`` into one batch.
 
         Scene ``b`` gives ``trajectories[b]`` ``[N_b,M,F,2]``, ``scores[b]`` ``[N_b,M]``,
         ``features[b]`` ``[N_b,M,D]``, ``origins[b]`` ``[N_b,2]``, ``headings[b]`` ``[N_b]`` and
-        optionally ``target_mask[b]`` ``[N_b]``. Padded agents get uniform scores (so that the
-        padding itself is a valid value) and ``agent_mask`` False.
+        optionally ``target_mask[b]`` ``[N_b]``, ``history[b]`` ``[N_b,P,2]`` and
+        ``history_mask[b]`` ``[N_b,P]`` (the same ``P`` in every scene). Padded agents get
+        uniform scores (so that the padding itself is a valid value) and ``agent_mask`` False.
         """
         B = len(trajectories)
         if B == 0:
@@ -262,6 +366,13 @@ class Proposals:
         tm = None
         if target_mask is not None:
             tm = _pad_stack([t.bool() for t in target_mask], n, False)
+        hist = hm = None
+        if history is not None:
+            if len(history) != B:
+                _fail("Proposals.from_list(history)", f"{B} scenes", f"{len(history)}")
+            hist = _pad_stack(history, n)
+            if history_mask is not None:
+                hm = _pad_stack([t.bool() for t in history_mask], n, False)
         return cls(
             trajectories=_pad_stack(trajectories, n),
             scores=sc,
@@ -270,6 +381,8 @@ class Proposals:
             headings=_pad_stack(headings, n),
             agent_mask=agent_mask,
             target_mask=tm,
+            history=hist,
+            history_mask=hm,
         )
 
 
@@ -380,6 +493,59 @@ class Refined:
         return Refined(self.trajectories.to(device), self.scales.to(device),
                        self.logits.to(device), self.scores.to(device), self.proposals.to(device),
                        stages)
+
+
+def _frame_evidence(traj: Tensor, origins: Tensor, headings: Tensor, agent_mask: Tensor,
+                    history: Tensor | None = None,
+                    history_mask: Tensor | None = None) -> dict[str, Tensor]:
+    """Per agent ``[B,N]``, whether it can tell the scene frame from the wrong ones (``*_tell``)
+    and whether it points to a wrong one (``*_bad``), from the mean over the modes of
+    ``traj [B,N,M,F,2]`` (``F >= 2``) at the first, second and ``F // 3``-th waypoints.
+
+    * Position (``pos_*``): a scene-frame trajectory, extrapolated one step back from its first
+      two waypoints (``start = 2 w0 - w1``), returns to the agent's origin; one relative to the
+      origin returns to ``(0, 0)``. An agent tells when its origin is more than
+      :data:`FRAME_SEPARATION` metres plus two steps from ``(0, 0)``, and is bad when ``start``
+      is nearer ``(0, 0)`` than its origin. A correct trajectory is bad only if its
+      extrapolation misses the origin by half that distance.
+    * Direction (``dir_*``): a scene-frame trajectory moves along the agent's heading (or, with
+      ``history``, the observed direction from the last observed position at least
+      :data:`FRAME_MIN_MOTION` metres from the origin); an unrotated one moves along +x. An agent
+      tells when it moves :data:`FRAME_MIN_MOTION` metres from ``w0`` to ``w[F // 3]`` and its
+      reference direction is more than 60 degrees from +x, and is bad when its direction is
+      within 30 degrees of +x and more than 60 degrees from the reference.
+
+    All-zero rows (placeholders for agents a first stage does not predict) and padded agents
+    never tell. Everything is a few ``[B,N]`` operations.
+    """
+    B, N, M, F, _ = traj.shape
+    j = min(max(F // 3, 1), F - 1)
+    w0, w1, wj = (traj[:, :, :, k].mean(2) for k in (0, 1, j))  # [B,N,2] each (views)
+    valid = agent_mask & ((w0.abs() + w1.abs() + wj.abs()).amax(-1) > 0)
+    start = 2 * w0 - w1
+    step = (w1 - w0).norm(dim=-1)
+    pos_tell = valid & (origins.norm(dim=-1) > FRAME_SEPARATION + 2 * step)
+    pos_bad = pos_tell & (start.norm(dim=-1) < (start - origins).norm(dim=-1))
+    d = wj - w0
+    d_len = d.norm(dim=-1)
+    ref = torch.stack([headings.cos(), headings.sin()], -1)
+    observed = torch.zeros_like(valid)
+    if history is not None:
+        P = history.shape[2]
+        hm = torch.ones_like(history[..., 0], dtype=torch.bool) if history_mask is None \
+            else history_mask
+        far = hm & ((history - origins[:, :, None]).norm(dim=-1) >= FRAME_MIN_MOTION)
+        last = torch.where(far, torch.arange(P, device=traj.device), -1).amax(-1)  # [B,N]
+        at = history.gather(2, last.clamp(min=0)[..., None, None].expand(B, N, 1, 2))[:, :, 0]
+        observed = last >= 0
+        ref = torch.where(observed[..., None], origins - at, ref)
+    ref_len = ref.norm(dim=-1)
+    dir_tell = valid & (d_len >= FRAME_MIN_MOTION) & (ref[..., 0] < _COS_60 * ref_len)
+    along_x = (d[..., 0] > 0) & (d[..., 1].abs() < _TAN_30 * d[..., 0])
+    off_ref = (d * ref).sum(-1) < _COS_60 * d_len * ref_len
+    dir_bad = dir_tell & along_x & off_ref
+    return {"pos_tell": pos_tell, "pos_bad": pos_bad, "dir_tell": dir_tell, "dir_bad": dir_bad,
+            "start": start, "direction": d, "reference": ref, "observed": observed}
 
 
 def _map_tensors(obj, fn):  # type: ignore[no-untyped-def]

@@ -3,18 +3,22 @@
     trnet demo [--sim [--train]] [--out DIR]  the main job on bundled real (or simulated) scenes
     trnet data sim --scenes N --out DIR       simulate a dataset (needs trnet[sim])
     trnet train --first-stage baseline --data SPEC --out DIR
-    trnet cache --adapter NAME --weights DIR --data SPEC --out CACHE
+    trnet cache --adapter NAME|MODULE:CALLABLE --weights DIR --data SPEC [--map SPEC] --out CACHE
     trnet train --cache CACHE --out DIR       a TRNet head on frozen, cached proposals
-    trnet eval --adapter NAME --weights DIR --data SPEC [--map SPEC] --json OUT.json
+    trnet eval --adapter NAME|MODULE:CALLABLE --weights DIR --data SPEC [--map SPEC]
+               --json OUT.json
     trnet eval --cache CACHE --head DIR --json OUT.json
     trnet bench [--quick] [--latency] [--hivt-train 2 --data av1:DIR --map navmap:DIR]
     trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask] [--aot]
-                                                                a .pt2 program and ONNX file
+                 [--no-onnx]                  a .pt2 program and ONNX file (ONNX: trnet[deploy])
 
-Data specs: ``av1:DIR``, ``av2:DIR``, ``scenarionet:DIR``, ``sim:DIR``, ``scenes:DIR``, ``compact:FILE``; map spec
-``navmap:MAPDIR``. ``--split`` picks ``train``, ``heldout`` or ``all`` scenes: Argoverse 1 uses
-its first 2,400 sequences (by id) for training and the last 500 as held out; other sources use
-the first ``--train-fraction`` of scenes in id order.
+``--adapter``: a bundled first stage (baseline, cv, hivt, pgp) or your own as MODULE:CALLABLE,
+where CALLABLE(weights_dir) returns a trnet.FirstStage. Data specs: ``av1:DIR``, ``av2:DIR``,
+``scenarionet:DIR``, ``sim:DIR``, ``scenes:DIR``, ``compact:FILE``; map spec ``navmap:MAPDIR``
+(Argoverse 1: without it the scenes carry no map, so TQSA has nothing to pool).
+``--split`` picks ``train``, ``heldout`` or ``all`` scenes: Argoverse 1 uses its first 2,400
+sequences (by id) for training and the last 500 as held out; other sources use the first
+``--train-fraction`` of scenes in id order.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from trnet.adapter import load_first_stage
+from trnet.adapter import check_adapter_name, load_first_stage
 from trnet.adapters.constant_velocity import load_first_stage as cv_first_stage
 from trnet.evaluation import evaluators as ev
 from trnet.io import weights
@@ -60,14 +64,16 @@ def _add_train_args(p: argparse.ArgumentParser) -> None:
 
 
 ADAPTER_HELP = ("the first stage: a bundled name (baseline, cv, hivt, pgp), or your own as "
-                "MODULE:CALLABLE, where CALLABLE(weights_dir) returns a trnet.jobs.FirstStage "
+                "MODULE:CALLABLE, where CALLABLE(weights_dir) returns a trnet.FirstStage "
                 "(see docs/adapters.md)")
+# What `trnet export` needs for the ONNX file (onnxruntime only runs it: not checked here).
+ONNX_MODULES = ("onnx", "onnxscript")
 
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="trnet", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    from trnet import __version__
+    from trnet._version import __version__
 
     parser.add_argument("--version", action="version", version=f"trnet {__version__}")
     parser.add_argument("--debug", action="store_true",
@@ -103,7 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("cache", help="run a frozen first stage once and cache its proposals")
-    p.add_argument("--adapter", default="baseline", help=ADAPTER_HELP)
+    p.add_argument("--adapter", default="baseline", metavar="NAME|MODULE:CALLABLE",
+                   help=ADAPTER_HELP)
     p.add_argument("--weights", default=None,
                    help="a weights folder (weights.json, first_stage/); not for --adapter cv")
     p.add_argument("--out", required=True, help="the cache folder to write")
@@ -112,7 +119,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_cache)
 
     p = sub.add_parser("eval", help="first stage vs refined metrics")
-    p.add_argument("--adapter", default=None,
+    p.add_argument("--adapter", default=None, metavar="NAME|MODULE:CALLABLE",
                    help=ADAPTER_HELP + "; default: the one in DIR/weights.json")
     p.add_argument("--weights", default=None,
                    help="a weights folder (weights.json, first_stage/, trnet/) to run live")
@@ -268,7 +275,8 @@ def cmd_train(args: argparse.Namespace) -> int:
 
 
 def _first_stage(args: argparse.Namespace):  # type: ignore[no-untyped-def]
-
+    if args.adapter:
+        check_adapter_name(args.adapter)  # an unknown name first, before what it would need
     if args.adapter == "cv" and not args.weights:  # the constant-velocity floor has no weights
         past, future = args.past or 20, args.future or 30
         return ({"adapter": "cv", "past": past, "future": future},
@@ -284,6 +292,7 @@ def _first_stage(args: argparse.Namespace):  # type: ignore[no-untyped-def]
                          "(only --adapter cv needs none)")
     info = weights.read_weights_info(args.weights)
     adapter = args.adapter or info.get("adapter", "baseline")
+    check_adapter_name(adapter)
     if info.get("adapter") and adapter != info["adapter"]:
         raise ValueError(f"--adapter {adapter}: the weights in {args.weights} are for "
                          f"{info['adapter']!r}")
@@ -291,9 +300,21 @@ def _first_stage(args: argparse.Namespace):  # type: ignore[no-untyped-def]
     return info, load_first_stage(adapter, Path(args.weights) / "first_stage")
 
 
-def cmd_cache(args: argparse.Namespace) -> int:
+def warn_no_map(args: argparse.Namespace, command: str) -> None:
+    """One line on stderr when Argoverse 1 data come without ``--map``: the scenes then carry no
+    map points, so TQSA (the head's tube-query attention over the map) gets nothing."""
+    from trnet.data.sources import parse_spec
 
-    info, first = _first_stage(args)
+    if args.data and args.map is None and parse_spec(args.data)[0] == "av1":
+        print(f"trnet {command}: warning: --data {args.data} without --map: Argoverse 1 "
+              "sequences carry no map, so TQSA gets no map points; pass the map spec --map "
+              "navmap:MAPDIR (a folder with the navigation maps MIA.json and PIT.json)",
+              file=sys.stderr)
+
+
+def cmd_cache(args: argparse.Namespace) -> int:
+    info, first = _first_stage(args)  # checks the --adapter name first
+    warn_no_map(args, "cache")  # once the arguments are known to be good, before any reading
     scenes = load_split(args, info.get("past", 20), info.get("future", 30))
     if info.get("adapter") == "cv":
         first = cv_first_stage(None, info["past"], info["future"], dt=scenes[0].dt)
@@ -322,6 +343,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
         result = ev.evaluate_cache(head, cache, convention=args.convention, ks=ks,
                                      batch_size=args.batch_size)
     else:
+        if args.adapter:
+            check_adapter_name(args.adapter)  # before the other arguments it would need
         own = bool(args.adapter) and (args.adapter == "cv" or ":" in args.adapter)
         if not args.data or not (args.weights or own):
             raise ValueError("trnet eval: expected --weights DIR --data SPEC, --adapter cv (or "
@@ -358,7 +381,28 @@ def cmd_bench(args: argparse.Namespace) -> int:
     return 0
 
 
+def missing_onnx_modules() -> list[str]:
+    """The modules of :data:`ONNX_MODULES` that cannot be imported (found without importing)."""
+    import importlib.util
+
+    missing = []
+    for name in ONNX_MODULES:
+        try:
+            found = importlib.util.find_spec(name) is not None
+        except (ImportError, ValueError):  # a broken install, or a module set to None
+            found = False
+        if not found:
+            missing.append(name)
+    return missing
+
+
 def cmd_export(args: argparse.Namespace) -> int:
+    if not args.no_onnx:  # checked before anything is written (the .pt2 comes first)
+        missing = missing_onnx_modules()
+        if missing:
+            raise ImportError(f"trnet export: the ONNX file needs {', '.join(ONNX_MODULES)} "
+                              f"(missing: {', '.join(missing)}): pip install 'trnet[deploy]', "
+                              "or pass --no-onnx for the .pt2 program alone")
     from trnet.deploy.export import export
 
     paths = export(args.head, args.out, onnx=not args.no_onnx, preset=args.preset, aot=args.aot,

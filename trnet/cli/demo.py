@@ -19,10 +19,11 @@ rule, stated on the figure, so that both directions of the change are shown as t
 * bottom row, degradations: the target whose minFDE6 rose most, and the median target among
   those worsened by more than :data:`VISIBLE` metres;
 
-with the counts of targets better, worse and within :data:`VISIBLE` metres. A row whose group is
-empty says so instead of showing a target. Each panel is zoomed on the endpoints (the whole scene
-is in the overview beside it), and framed and labelled green ("better by 2.44 m") or red ("worse
-by 0.31 m").
+(the median by the size of the change; for an even count the middle one nearer zero; none for a
+group of one), with the counts of targets better, worse and within :data:`VISIBLE` metres. A row
+whose group is empty says so instead of showing a target. Each panel is zoomed on the endpoints
+(the whole scene is in the overview beside it), and framed and labelled green ("better by
+2.44 m") or red ("worse by 0.31 m").
 
 The picture needs matplotlib (``pip install 'trnet[viz]'``). Without it the demo says so in one
 line *before* the evaluation, then runs it and writes the table and ``results.json`` but no
@@ -85,28 +86,31 @@ def train_demo(train, held, out: Path, epochs: int | None = None,  # type: ignor
     bcfg = BaselineConfig(past=past, horizon=future)
     if first_stage:
         training_jobs.train_baseline(train, weights, bcfg,
-                            TrainConfig(epochs=epochs or FIRST_EPOCHS, batch_size=32),
-                            max_agents=MAX_AGENTS, progress=progress, resume=False)
+                                     TrainConfig(epochs=epochs or FIRST_EPOCHS, batch_size=32),
+                                     max_agents=MAX_AGENTS, progress=progress, resume=False)
 
     def train_fold(scenes, work: Path):  # type: ignore[no-untyped-def]
         if not (work / "first_stage" / "baseline.safetensors").is_file():
             training_jobs.train_baseline(scenes, work, bcfg,
-                                TrainConfig(epochs=epochs or FIRST_EPOCHS, batch_size=32),
-                                max_agents=MAX_AGENTS, progress=progress, resume=True)
+                                         TrainConfig(epochs=epochs or FIRST_EPOCHS,
+                                                     batch_size=32),
+                                         max_agents=MAX_AGENTS, progress=progress, resume=True)
         return baseline_first_stage(work / "first_stage", max_agents=MAX_AGENTS)
 
     # The head trains on out-of-fold proposals (see training_jobs.build_out_of_fold_cache): on 240
     # scenes the first stage fits its training scenes far better than new ones.
     cache = ProposalCache(training_jobs.build_out_of_fold_cache(train, train_fold, out / "oof",
-                                                       progress=progress))
-    training_jobs.train_head(cache, weights, training_jobs.head_config_for(cache, **HEAD_OPTIONS),
-                    TrainConfig(epochs=epochs or HEAD_EPOCHS, batch_size=32), progress=progress,
-                    resume=False)
-    weights_info.write_weights_info(weights, {"adapter": "baseline", "past": past, "future": future,
-                                      "map": None, "max_agents": MAX_AGENTS,
-                                      "data": "bundled highway-env scenes, training split",
-                                      "head_training": "out-of-fold proposals, 2 folds",
-                                      "epochs": epochs or FIRST_EPOCHS})
+                                                                progress=progress))
+    training_jobs.train_head(cache, weights,
+                             training_jobs.head_config_for(cache, **HEAD_OPTIONS),
+                             TrainConfig(epochs=epochs or HEAD_EPOCHS, batch_size=32),
+                             progress=progress, resume=False)
+    weights_info.write_weights_info(weights, {"adapter": "baseline", "past": past,
+                                              "future": future, "map": None,
+                                              "max_agents": MAX_AGENTS,
+                                              "data": "bundled highway-env scenes, training split",
+                                              "head_training": "out-of-fold proposals, 2 folds",
+                                              "epochs": epochs or FIRST_EPOCHS})
     return weights
 
 
@@ -207,11 +211,14 @@ class Panels:
                 continue  # a panel needs the whole ground truth
             pm = scene.point_mask[b]
             item = {
-                "history": batch.history[b].numpy(), "history_mask": batch.history_mask[b].numpy(),
+                "history": batch.history[b].numpy(),
+                "history_mask": batch.history_mask[b].numpy(),
                 "target": n, "future": batch.future[b, n].numpy(),
-                "proposals": p.trajectories[b, n].numpy(), "proposal_scores": p.scores[b, n].numpy(),
+                "proposals": p.trajectories[b, n].numpy(),
+                "proposal_scores": p.scores[b, n].numpy(),
                 "refined": r.trajectories[b, n].numpy(), "refined_scores": r.scores[b, n].numpy(),
-                "points": scene.points[b][pm].numpy(), "title": f"scene {batch.scene_ids[b]}, agent {n}"}
+                "points": scene.points[b][pm].numpy(),
+                "title": f"scene {batch.scene_ids[b]}, agent {n}"}
             item["change"] = (min_fde(item["refined"], item["future"])
                               - min_fde(item["proposals"], item["future"]))
             self.items.append(item)
@@ -231,9 +238,8 @@ class Panels:
                 picks += [(None, f"no target with a {word} above {VISIBLE:g} m")]
                 continue
             picks.append((group[0], f"largest {word}"))
-            rest = group[1:]
-            if rest:  # the median of the group, the extreme left out (the lower middle if even)
-                picks.append((rest[(len(rest) - 1) // 2],
+            if len(group) > 1:  # the median (even count: the middle one nearer zero)
+                picks.append((group[len(group) // 2],
                               f"median {word} (of {len(group)} above {VISIBLE:g} m)"))
         return picks, counts
 
@@ -251,12 +257,12 @@ class Panels:
             panels.append({**item, "label": label})
             self.chosen.append({"scene": item["title"], "label": label,
                                 "minFDE_change_m": float(self.items[i]["change"])})
-        caption = (f"Panels, by a fixed rule: top, the largest improvement in minFDE6 and the "
-                   f"median of the {counts['better']} targets better by more than {VISIBLE:g} m; "
-                   f"bottom, the largest degradation and the median of the {counts['worse']} "
-                   f"worse by more than {VISIBLE:g} m ({counts['within']} of "
-                   f"{counts['targets']} changed by less).\nEach panel is zoomed on the "
-                   "endpoints, framed green (better) or red (worse); the whole scene is beside "
+        caption = (f"Panels by a fixed rule. Top: the largest improvement in minFDE6, and the "
+                   f"median of the {counts['better']} targets better by more than {VISIBLE:g} m."
+                   f"\nBottom: the largest degradation, and the median of the {counts['worse']} "
+                   f"targets worse by more than {VISIBLE:g} m ({counts['within']} of "
+                   f"{counts['targets']} targets changed by less).\nEach panel is zoomed on the "
+                   "endpoints and framed green (better) or red (worse); the whole scene is beside "
                    "it, the zoom boxed.")
         return plot_changes(panels, path, tube_radius, title=title, headline=headline(result),
                             caption=caption)

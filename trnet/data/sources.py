@@ -16,6 +16,7 @@ from trnet.data.av1 import natural_key
 from trnet.data.scene import Scene, SkipReport
 
 KINDS = ("av1", "scenarionet", "av2", "sim", "scenes", "compact")
+_SPEC_FORMS = tuple(f"{k}:{'FILE' if k == 'compact' else 'DIR'}" for k in KINDS)
 AV1_SPLIT = (2400, 500)  # train / held-out of the 2,900 AV1 sequences, in id order
 
 
@@ -23,8 +24,7 @@ def parse_spec(spec: str) -> tuple[str, str]:
     """``"kind:PATH"`` -> ``(kind, PATH)``; the path may itself contain ``:``."""
     kind, sep, path = str(spec).partition(":")
     if not sep or kind not in KINDS or not path:
-        raise ValueError(f"data spec: expected one of {', '.join(k + ':DIR' for k in KINDS)}, "
-                         f"got {spec!r}")
+        raise ValueError(f"data spec: expected one of {', '.join(_SPEC_FORMS)}, got {spec!r}")
     return kind, path
 
 

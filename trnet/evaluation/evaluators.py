@@ -11,10 +11,11 @@ and the paired bootstrap, in one call.
 The evaluators of the pipeline
 (a proposal cache, a first stage on scenes, several heads on one cache) live here too.
 
-The metrics are those of :class:`trnet.evaluation.metrics.ForecastMetrics` (the official Argoverse
-definitions by default; ``convention="nuscenes"`` for nuScenes); the bootstrap pairs the two
-stages sample by sample (:func:`trnet.evaluation.metrics.paired_bootstrap`; negative change: refinement is
-better).
+The metrics are those of :class:`trnet.evaluation.metrics.ForecastMetrics` (the official
+Argoverse definitions by default; ``convention="nuscenes"`` for nuScenes); the bootstrap pairs the
+two stages sample by sample (:func:`trnet.evaluation.metrics.paired_bootstrap`; negative change:
+refinement is better). :func:`evaluate` needs the ground truth from the adapter's
+``targets(batch)``: a plain function is wrapped as ``CallableAdapter(fn, targets=...)``.
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from trnet.adapter import FirstStage
+from trnet.adapter import FirstStage, targets_of
 from trnet.data.batch import scene_batches
 from trnet.data.scene import Scene
 from trnet.evaluation.metrics import ForecastMetrics, paired_bootstrap
@@ -205,13 +206,14 @@ def evaluate_batches(predictor: nn.Module, adapter: Any, head: nn.Module | None,
     ``ks[0]`` under ``"paired"``. ``head=None`` evaluates the first stage alone.
     ``on_batch(batch, proposals, scene, refined)`` sees every batch's outputs (pictures)."""
 
+    targets = targets_of(adapter, "trnet.evaluate")  # before any batch runs
     fm, rm = new_metrics(convention, ks), new_metrics(convention, ks)
     predictor.eval()
     if head is not None:
         head.eval()
     for batch in progress_bar(batches, desc="evaluating", total=total, disable=not progress):
         p, scene = adapter(predictor, batch)
-        fut, fmask = adapter.targets(batch)
+        fut, fmask = targets(batch)
         _update(fm, p.trajectories, p.scores, fut, fmask, p.target_mask)
         r = None
         if head is not None:
