@@ -64,7 +64,7 @@ class Steps:
         for name in ("replace", "rename", "fsync", "unlink"):
             setattr(os, name, before(getattr(os, name)))
         shutil.rmtree = before(shutil.rmtree)
-        trnet.atomic._exchange = before(trnet.atomic._exchange)
+        trnet.io.atomic._exchange = before(trnet.io.atomic._exchange)
         orig_bytes = Path.write_bytes
 
         def write_bytes(path, data):  # type: ignore[no-untyped-def]

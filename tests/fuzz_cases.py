@@ -20,6 +20,7 @@ caches, scene stores, heads) are never silent.
 from __future__ import annotations
 
 import gzip
+import importlib.util
 import json
 import pickle
 import shutil
@@ -35,9 +36,10 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
+from helpers import SHARED_DATA as SHARED
+
 from trnet.errors import TrnetError
 
-SHARED = Path(__file__).resolve().parents[2] / "shared" / "data"
 FLIPS = (0.03, 0.3, 0.6, 0.97)  # where (fraction of the file) a byte is flipped
 
 
@@ -416,6 +418,11 @@ def pgp_subject(official: bool) -> Subject:
                    load, checksummed=not official)
 
 
+def has_av2() -> bool:
+    """The real-AV2 subject needs the ``av2`` extra (``pip install -e ".[av2]"``)."""
+    return importlib.util.find_spec("av2") is not None
+
+
 def subjects() -> list[Subject]:
     out = [av1_subject(real=False), scenarionet_subject(real=False), navmap_subject(),
            store_subject(), cache_subject(), head_subject(), hivt_subject(official=False),
@@ -425,7 +432,7 @@ def subjects() -> list[Subject]:
         out.append(av1_subject(real=True))
     if (SHARED / "scenarionet" / "overpass").is_dir():
         out.append(scenarionet_subject(real=True))
-    if (SHARED / "av2" / "forecasting_scenarios").is_dir():
+    if (SHARED / "av2" / "forecasting_scenarios").is_dir() and has_av2():
         out.append(av2_subject())
     return out
 

@@ -1,10 +1,24 @@
-"""Random inputs for the core tests."""
+"""Shared test helpers: random inputs, rigid motions, a small proposal cache, and the markers
+for tests that need ``../shared/data``."""
 
 import math
+from pathlib import Path
 
+import pytest
 import torch
 
 from trnet import Proposals, SceneContext
+
+# ../shared/data beside the repository (CI has it too; a bare clone does not)
+SHARED_DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def needs_shared(*folders: str) -> pytest.MarkDecorator:
+    """Skip unless every folder (``"av1"``, ``"scenarionet/nuscenes_0"``) is in
+    ``../shared/data``."""
+    absent = [f for f in folders if not (SHARED_DATA / f).is_dir()]
+    return pytest.mark.skipif(bool(absent), reason="not present: " + ", ".join(
+        f"../shared/data/{f}" for f in absent))
 
 
 def random_inputs(B=2, N=4, M=3, F=8, D=16, L=40, seed=0, dtype=torch.float64, spread=12.0):
@@ -41,3 +55,50 @@ def perturb(model, seed=0, scale=0.05):
         for p in model.parameters():
             p.add_(torch.randn(p.shape, generator=g, dtype=p.dtype) * scale)
     return model
+
+
+def make_cache(path, scenes=12, seed=0):
+    """A proposal cache of ``scenes`` random scenes (4 a batch, more agents and map points in
+    each batch), one target each, in shards of 5 scenes."""
+    from trnet.io.cache import write_cache
+
+    def gen():
+        for k in range(scenes // 4):
+            p, s = random_inputs(B=4, N=3 + k, M=3, F=6, D=8, L=10 + 5 * k, seed=seed + k,
+                                 dtype=torch.float32)
+            tm = torch.zeros(4, 3 + k, dtype=torch.bool)
+            tm[:, 0] = True
+            p = p.replace(target_mask=tm)
+            fut = p.trajectories[:, :, 0] + 0.3
+            fm = torch.ones(fut.shape[:-1], dtype=torch.bool)
+            yield p, s, fut, fm, [f"s{k}_{b}" for b in range(4)]
+
+    return write_cache(gen(), path, meta={"what": "test"}, scenes_per_shard=5)
+
+
+def overfit(model, p, s, future, steps=100, lr=3e-3):
+    """Train ``model`` (a head: ``model(p, s)``, ``model.loss(refined, future)``) for ``steps``
+    AdamW steps on one fixed batch; returns ``(first total loss, final regression loss, minFDE
+    before, minFDE after)``, the minFDEs over all agents of the batch. For the heads' "learns a
+    known correction" tests."""
+    from trnet.evaluation.metrics import evaluate
+
+    opt = torch.optim.AdamW(model.parameters(), lr=lr)
+    first = None
+    for _ in range(steps):
+        loss = model.loss(model(p, s), future)["total"]
+        first = first if first is not None else float(loss.detach())
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    model.eval()
+    with torch.no_grad():
+        r = model(p, s)
+        final = float(model.loss(r, future)["reg"])
+
+    def flat(x):
+        return x.reshape(-1, *x.shape[2:])
+
+    before = evaluate(flat(p.trajectories), flat(p.scores), flat(future))["minFDE"]
+    after = evaluate(flat(r.trajectories), flat(r.scores), flat(future))["minFDE"]
+    return first, final, before, after

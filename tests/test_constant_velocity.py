@@ -10,14 +10,14 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
+from trnet import TRNet, TRNetConfig
 from trnet.adapters.constant_velocity import (
     FEATURE_DIM,
     ConstantVelocity,
     ConstantVelocityAdapter,
     ConstantVelocityConfig,
 )
-
-from trnet import TRNet, TRNetConfig
 from trnet.data.batch import collate
 from trnet.data.scene import Scene
 
@@ -81,7 +81,9 @@ def test_rigid_motion_equivariance(angle, dx, dy, seed):
     c, s = math.cos(angle), math.sin(angle)
     R = np.array([[c, -s], [s, c]])
     moved = Scene(**{**scene.__dict__})
-    moved.positions = (scene.positions.astype(np.float64) @ R.T + [dx, dy]).astype(np.float32)
+    # kept in float64, as the readers keep large coordinates: rounding the moved positions to
+    # float32 (steps of 3e-5 m at 500 m) would perturb the slow agents' yaw rates by ~1e-2
+    moved.positions = scene.positions.astype(np.float64) @ R.T + [dx, dy]
     moved.headings = scene.headings + angle
     a, b = collate([scene], P, F), collate([moved], P, F)
     oa, ob = ConstantVelocity()(a), ConstantVelocity()(b)
@@ -152,10 +154,10 @@ def test_cli_takes_your_own_first_stage_as_an_import_path(tmp_path, capsys, monk
     from trnet.io.cache import ProposalCache
 
     (tmp_path / "my_first_stage.py").write_text(
-        "from trnet import jobs\n"
+        "from trnet.adapters.constant_velocity import load_first_stage\n"
         "def make(weights_dir):\n"
         "    assert weights_dir is None\n"
-        "    return cv_first_stage(None, 20, 30)\n"
+        "    return load_first_stage(None, 20, 30)\n"
         "def wrong(weights_dir):\n"
         "    return 42\n")
     monkeypatch.syspath_prepend(str(tmp_path))

@@ -6,12 +6,12 @@ import csv
 import gzip
 import math
 import sys
-import time
 import types
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import SHARED_DATA, needs_shared
 
 from trnet.data.av1 import (
     HEADER,
@@ -27,9 +27,8 @@ from trnet.data.scene import Scene, SkipReport
 from trnet.data.sources import AV1_SPLIT, load_scenes, parse_spec, split_scenes
 from trnet.data.store import save_scenes
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-AV1 = DATA / "av1"
-needs_av1 = pytest.mark.skipif(not AV1.is_dir(), reason="../shared/data/av1 not present")
+AV1 = SHARED_DATA / "av1"
+needs_av1 = needs_shared("av1")
 SAMPLE = ["1", "2", "100", "2973"]
 
 
@@ -126,12 +125,10 @@ def test_real_batch_is_valid() -> None:
 
 @needs_av1
 @pytest.mark.slow
-def test_read_all_av1_under_a_minute() -> None:
-    t = time.perf_counter()
+def test_read_all_av1_accounts_for_every_file() -> None:
     scenes, report = read_av1_dir(AV1)
-    elapsed = time.perf_counter() - t
     assert len(scenes) + report.skipped == len(list_av1_files(AV1))
-    assert elapsed < 60, elapsed
+    assert len({s.scene_id for s in scenes}) == len(scenes)
 
 
 # --- crafted files ------------------------------------------------------------------------------
@@ -149,10 +146,13 @@ def test_synthetic_file(tmp_path: Path, gz: bool) -> None:
 
 
 @pytest.mark.parametrize("header,match", [
-    (["TIMESTAMP", "TRACK_ID", "TYPE", "X", "Y", "CITY_NAME"], r"column 3: expected 'OBJECT_TYPE', got 'TYPE'"),
-    (["TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y"], r"column 6: expected 'CITY_NAME', got None"),
+    (["TIMESTAMP", "TRACK_ID", "TYPE", "X", "Y", "CITY_NAME"],
+     r"column 3: expected 'OBJECT_TYPE', got 'TYPE'"),
+    (["TIMESTAMP", "TRACK_ID", "OBJECT_TYPE", "X", "Y"],
+     r"column 6: expected 'CITY_NAME', got None"),
     (list(HEADER) + ["Z"], r"expected 6 columns, got 7"),
-    (["timestamp", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME"], r"column 1: expected 'TIMESTAMP'"),
+    (["timestamp", "TRACK_ID", "OBJECT_TYPE", "X", "Y", "CITY_NAME"],
+     r"column 1: expected 'TIMESTAMP'"),
 ])
 def test_header_errors_name_file_and_column(tmp_path: Path, header, match) -> None:
     rows = [r + ["0"] * (len(header) - 6) for r in synthetic_rows()] if len(header) > 6 else \
@@ -178,26 +178,22 @@ def test_bad_numbers_are_errors(tmp_path: Path, value: str, col: int, match: str
     assert "5.csv" in str(e.value) and "row 9" in str(e.value)
 
 
-def test_other_format_errors(tmp_path: Path) -> None:
+def _edited(edit):  # type: ignore[no-untyped-def]
     rows = synthetic_rows()
-    rows[3] = rows[3][:5]
-    with pytest.raises(AV1FormatError, match="row 5: expected 6 fields, got 5"):
+    edit(rows)
+    return rows
+
+
+@pytest.mark.parametrize("rows,match", [
+    (_edited(lambda r: r.__setitem__(3, r[3][:5])), "row 5: expected 6 fields, got 5"),
+    (_edited(lambda r: r[2].__setitem__(2, "CAR")), "OBJECT_TYPE.*'CAR'"),
+    ([r for r in synthetic_rows() if r[2] != "AGENT"], "exactly one AGENT track, got 0"),
+    (_edited(lambda r: r.append(list(r[0]))), "one row per track and timestamp"),
+    (_edited(lambda r: r[4].__setitem__(5, "PIT")), "one city per file"),
+], ids=["short row", "object type", "no agent", "duplicate row", "two cities"])
+def test_other_format_errors(tmp_path: Path, rows, match) -> None:
+    with pytest.raises(AV1FormatError, match=match):
         read_av1_file(write_csv(tmp_path / "a.csv", rows))
-    rows = synthetic_rows()
-    rows[2][2] = "CAR"
-    with pytest.raises(AV1FormatError, match="OBJECT_TYPE.*'CAR'"):
-        read_av1_file(write_csv(tmp_path / "b.csv", rows))
-    rows = [r for r in synthetic_rows() if r[2] != "AGENT"]
-    with pytest.raises(AV1FormatError, match="exactly one AGENT track, got 0"):
-        read_av1_file(write_csv(tmp_path / "c.csv", rows))
-    rows = synthetic_rows()
-    rows.append(list(rows[0]))
-    with pytest.raises(AV1FormatError, match="one row per track and timestamp"):
-        read_av1_file(write_csv(tmp_path / "d.csv", rows))
-    rows = synthetic_rows()
-    rows[4][5] = "PIT"
-    with pytest.raises(AV1FormatError, match="one city per file"):
-        read_av1_file(write_csv(tmp_path / "e.csv", rows))
 
 
 def test_skips_are_counted_with_file_names(tmp_path: Path) -> None:

@@ -4,31 +4,33 @@ from __future__ import annotations
 
 import json
 import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import SHARED_DATA, needs_shared
 
 from trnet import point_types
 from trnet.data import av2 as av2_reader
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "av2" / "forecasting_scenarios"
+DATA = SHARED_DATA / "av2" / "forecasting_scenarios"
 
 
 def test_import_without_av2_gives_install_hint(monkeypatch, tmp_path):
-    monkeypatch.setitem(sys.modules, "av2", None)
+    # every av2 module, also those an earlier test imported (a cached submodule imports anyway)
+    for name in [m for m in sys.modules if m == "av2" or m.startswith("av2.")] + ["av2"]:
+        monkeypatch.setitem(sys.modules, name, None)
     with pytest.raises(ImportError, match=r"pip install 'trnet\[av2\]'"):
         av2_reader.read_av2_dir(tmp_path)
 
 
-needs_data = pytest.mark.skipif(not DATA.is_dir(), reason=f"{DATA} not present")
+needs_data = needs_shared("av2/forecasting_scenarios")
 
 
 @pytest.fixture(scope="module")
 def files():
     pytest.importorskip("av2")
     if not DATA.is_dir():
-        pytest.skip(f"{DATA} not present")
+        pytest.skip("../shared/data/av2/forecasting_scenarios not present")
     parquet = min(DATA.rglob("scenario_*.parquet"))
     return parquet, av2_reader.find_map(parquet)
 

@@ -70,7 +70,8 @@ import os
 for line, argv in json.loads(sys.argv[1]):
     sys.argv = argv[1:] if argv[0] != "-m" else [argv[1], *argv[2:]]
     for name, mod in list(sys.modules.items()):  # an example's sibling modules (run, ...)
-        if os.path.abspath(getattr(mod, "__file__", None) or "/").startswith(os.path.abspath("examples")):
+        where = os.path.abspath(getattr(mod, "__file__", None) or "/")
+        if where.startswith(os.path.abspath("examples")):
             del sys.modules[name]
     if argv[0] != "-m":
         sys.path.insert(0, os.path.dirname(os.path.abspath(argv[1])))

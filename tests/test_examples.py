@@ -1,4 +1,5 @@
-"""The examples run end to end on a few real sequences (skipped without ../shared/data)."""
+"""The examples run end to end on a few real sequences (skipped without ../shared/data). Each
+trains in a subprocess for tens of seconds, so they are slow tests (CI's second step)."""
 
 import json
 import subprocess
@@ -17,6 +18,7 @@ def run(args, timeout=600):
     return proc.stdout
 
 
+@pytest.mark.slow
 def test_hivt_example_end_to_end(shared_data, tmp_path):
     out = run(["examples/hivt/run.py", "--work", str(tmp_path), "--epochs", "1",
                "--head-epochs", "1", "--limit", "20", "--batch-size", "8"])
@@ -80,6 +82,7 @@ def test_committed_hivt_weights_reproduce_the_documented_evaluation(shared_data,
     assert "--map navmap:MAPDIR" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_av1_ablation_example_end_to_end(shared_data, tmp_path):
     run(["examples/av1/run_ablation.py", "--work", str(tmp_path), "--limit", "20",
          "--first-epochs", "1", "--head-epochs", "1"])
@@ -98,6 +101,7 @@ def test_av1_ablation_example_end_to_end(shared_data, tmp_path):
     assert "pia" not in r["baseline_none"]  # heads only on the map-aware first stage
 
 
+@pytest.mark.slow
 def test_custom_predictor_route_api_and_cli(shared_data, tmp_path):
     """examples/custom: a GRU predictor of "our own" is trained, wrapped, cached, given a head,
     saved, reloaded and evaluated, through the API and the CLI (--adapter MODULE:CALLABLE)."""

@@ -19,7 +19,7 @@ import numpy as np
 import pytest
 import torch
 from fault_worker import cache_batches, head, scenes
-from fuzz_cases import SHARED, av1_csv, run_all, synthetic_av1_rows, synthetic_scenario
+from fuzz_cases import SHARED, av1_csv, has_av2, run_all, synthetic_av1_rows, synthetic_scenario
 from helpers import random_inputs
 
 from trnet import TRNet, TRNetConfig
@@ -40,6 +40,7 @@ HERE = Path(__file__).resolve().parent
 
 
 # --- kills at every step -----------------------------------------------------------------------
+# One worker process forks a child per write step (about 80 kills): slow tests (CI's second step).
 @pytest.fixture(scope="module")
 def kills(tmp_path_factory):
     out = tmp_path_factory.mktemp("kills")
@@ -49,6 +50,7 @@ def kills(tmp_path_factory):
     return json.loads((out / "results.json").read_text())
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("what", ["cache", "store", "head"])
 def test_a_kill_at_any_step_leaves_old_new_or_refused(kills, what):
     r = kills[what]
@@ -61,12 +63,14 @@ def test_a_kill_at_any_step_leaves_old_new_or_refused(kills, what):
     assert r["final"] == "new" and r["leftovers"] == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("what", ["cache", "store"])
 def test_folders_are_never_refused_after_a_kill(kills, what):
     """Built in a temporary folder and swapped: a reader always sees a complete folder."""
     assert {v[1] for v in kills[what]["outcomes"].values()} <= {"old", "new"}
 
 
+@pytest.mark.slow
 def test_a_killed_training_resumes_to_the_uninterrupted_weights(kills):
     r = kills["train"]
     runs = list(r["outcomes"].values()) + r["timed"]
@@ -93,13 +97,21 @@ def test_fuzz_checksummed_formats_are_never_silent(fuzz):
     assert not silent, silent
 
 
+@pytest.mark.skipif(not (SHARED / "av2" / "forecasting_scenarios").is_dir(),
+                    reason="no ../shared/data/av2/forecasting_scenarios")
+@pytest.mark.skipif(not has_av2(), reason="the AV2 reader needs av2: pip install -e '.[av2]'")
+def test_fuzz_covers_the_real_av2_reader(fuzz):
+    """Without the extra the fuzz leaves the AV2 subject out; with it the subject is there."""
+    assert any(r["subject"].startswith("av2") for r in fuzz)
+
+
 def test_fuzz_content_damage_is_never_silent(fuzz):
     """Everything but a flipped byte inside an unchecked format (pickle, parquet, torch zip)."""
     silent = [r for r in fuzz if r["outcome"] == "silent" and "byte flip" not in r["mutation"]]
     assert not silent, silent
 
 
-# --- §1: the issue's cases -------------------------------------------------------------------------
+# --- §1: the issue's cases ------------------------------------------------------------------------
 def test_issue_mixed_cache_folder_is_refused(tmp_path):
     """Old index.json beside a new shard 0 and two old shards gave other numbers silently."""
     write_cache(cache_batches(0), tmp_path / "a", scenes_per_shard=2)
@@ -170,7 +182,7 @@ def test_head_on_another_first_stage_warns(tmp_path):
     assert diff and "first_stage_weights_sha256" in diff[0]
 
 
-# --- §4: the issue's cases -------------------------------------------------------------------------
+# --- §4: the issue's cases ------------------------------------------------------------------------
 def _gz_av1(tmp_path: Path) -> Path:
     p = tmp_path / "d" / "1.csv.gz"
     p.parent.mkdir()
@@ -259,7 +271,7 @@ def test_cli_prints_one_line_and_debug_the_traceback(tmp_path, capsys):
         cli_main(["eval", "--cache", str(tmp_path), "--head", str(tmp_path), "--debug"])
 
 
-# --- §5: the issue's cases -------------------------------------------------------------------------
+# --- §5: the issue's cases ------------------------------------------------------------------------
 def _state(t, x, y=0.0, heading=0.0):
     return SimpleNamespace(timestep=t, position=(x, y), heading=heading)
 
@@ -350,7 +362,7 @@ def test_issue_av1_duplicates_reducing_timestamps_are_a_format_error(tmp_path):
     assert e.value.reason == "duplicate_row"
 
 
-# --- §7: the issue's cases -------------------------------------------------------------------------
+# --- §7: the issue's cases ------------------------------------------------------------------------
 BYTES_1GB = b"\x80\x04\x8c\x08builtins\x8c\x05bytes\x93J\x00\xca\x9a;\x85R."  # bytes(10**9)
 BYTEARRAY_1GB = b"\x80\x04\x8c\x08builtins\x8c\tbytearray\x93J\x00\xca\x9a;\x85R."
 LIST_RANGE_1G = (b"\x80\x04\x8c\x08builtins\x8c\x04list\x93\x8c\x08builtins"

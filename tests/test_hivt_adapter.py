@@ -9,7 +9,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from helpers import SHARED_DATA
 from torch import nn
+
+from trnet.adapter import resolve_adapter
 from trnet.adapters.hivt import (
     HiVT,
     HiVTAdapter,
@@ -20,17 +23,14 @@ from trnet.adapters.hivt import (
 )
 from trnet.adapters.hivt.decoder import MLPDecoder
 from trnet.adapters.hivt.graph import rotation_matrices
-
-from trnet.adapter import resolve_adapter
 from trnet.bench.synthetic import synthetic_scene, transformed
 from trnet.data.batch import collate
 from trnet.point_types import ROAD_CENTERLINE
 from trnet.types import Proposals
 
 torch.set_num_threads(1)
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-AV1 = DATA / "av1"
-NAVMAP = DATA / "av1-navmap"
+AV1 = SHARED_DATA / "av1"
+NAVMAP = SHARED_DATA / "av1-navmap"
 
 
 def scenes(n: int = 3, seed: int = 10) -> list:
@@ -422,9 +422,8 @@ def test_batch_without_windows_takes_lanes_from_the_map_points(port: HiVT) -> No
 
 
 def test_first_stage_folder_round_trip(tmp_path: Path) -> None:
-    from trnet.adapters.hivt import load_first_stage, save_first_stage
-
     from trnet.adapter import load_first_stage as load_named
+    from trnet.adapters.hivt import load_first_stage, save_first_stage
 
     torch.manual_seed(3)
     m = HiVT().eval()
@@ -444,9 +443,8 @@ def test_first_stage_folder_round_trip(tmp_path: Path) -> None:
 def test_first_stage_without_lanes_ignores_the_map(tmp_path: Path) -> None:
     """``lane_types=[]`` (examples/hivt/run.py --hivt-lanes none): HiVT sees no lanes, so its
     proposals are those of the same scenes with no map, while the batch keeps its map points."""
-    from trnet.adapters.hivt import save_first_stage
-
     from trnet.adapter import load_first_stage as load_named
+    from trnet.adapters.hivt import save_first_stage
 
     torch.manual_seed(4)
     m = HiVT().eval()

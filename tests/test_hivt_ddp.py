@@ -1,5 +1,5 @@
 """Issue 11 §1: HiVT-64 training split over torchrun processes computes the one-process step
-(the whole batch's loss means rebuilt by trnet.train.global_mean)."""
+(the whole batch's loss means rebuilt by trnet.training.loop.global_mean)."""
 
 from __future__ import annotations
 
@@ -30,7 +30,6 @@ def test_plain_averaging_of_the_halves_would_differ():
     """The control for the next test: on the benchmark's batches the two halves' own means,
     averaged (plain DDP), are not the whole batch's gradient; weighted by their counts they are."""
     from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
-
     from trnet.bench.hivt_train import _batches
 
     torch.manual_seed(0)
@@ -51,14 +50,15 @@ def test_plain_averaging_of_the_halves_would_differ():
     assert plain > 1e-3 and exact < 1e-5, (plain, exact)
 
 
+@pytest.mark.slow  # two torchrun processes and one more: tens of seconds
 def test_two_processes_give_the_one_process_gradient():
     """Two torchrun processes of 2 scenes each against one process of the 4: the first step's
     gradients agree to float rounding (plain averaging would not: the test above)."""
     pytest.importorskip("torch.distributed")
-    from trnet.adapters.hivt import train_bench
+    from trnet.bench import hivt_train
 
-    res = train_bench.run(steps=1, warmup=0, processes=2, rounds=1, batch_size=4, dropout=0.0,
-                          log=lambda *_: None)
+    res = hivt_train.run(steps=1, warmup=0, processes=2, rounds=1, batch_size=4, dropout=0.0,
+                         log=lambda *_: None)
     assert res["max_relative_grad_diff"] < 1e-5, res["max_relative_grad_diff"]
     per_step = res["sides"]["2 processes"][0]["peak_rss_gib_per_step"]
     assert len(per_step) == 2 and all(len(r) == 1 for r in per_step)  # both ranks reported

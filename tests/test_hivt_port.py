@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
+
 from trnet.adapters.hivt import (
     CheckpointError,
     HiVT,
@@ -25,7 +26,6 @@ from trnet.adapters.hivt import (
     save_safetensors,
 )
 from trnet.adapters.hivt.graph import rotation_matrices, scatter_sum, segment_softmax
-
 from trnet.bench.synthetic import synthetic_scene
 
 torch.set_num_threads(1)

@@ -135,7 +135,8 @@ def test_miss_threshold_boundaries():
     traj = t([[[[3, 0], [5, 0]]]])
     assert evaluate(traj, t([[1.0]]), fut, k=1)["MR"] == 0.0
     assert evaluate(traj, t([[1.0]]), fut, k=1, convention="nuscenes")["MR"] == 1.0
-    assert evaluate(traj, t([[1.0]]), fut, k=1, convention="nuscenes", miss_threshold=3.5)["MR"] == 0
+    assert evaluate(traj, t([[1.0]]), fut, k=1, convention="nuscenes",
+                    miss_threshold=3.5)["MR"] == 0
 
 
 # --- future_mask ---------------------------------------------------------------------------
@@ -346,7 +347,8 @@ def test_input_kinds_agree():
     ({"trajectories": torch.zeros(1, 3, 2)}, r"trajectories: expected shape \[S,M,F,2\]"),
     ({"scores": torch.zeros(1, 2)}, r"scores: expected shape \[S=1,M=3\], got shape \[1, 2\]"),
     ({"future": torch.zeros(1, 3, 2)}, r"future: expected shape \[S=1,F=2,2\], got .*\[1, 3, 2\]"),
-    ({"future_mask": torch.ones(1, 3, dtype=torch.bool)}, r"future_mask: expected shape \[S=1,F=2\]"),
+    ({"future_mask": torch.ones(1, 3, dtype=torch.bool)},
+     r"future_mask: expected shape \[S=1,F=2\]"),
     ({"future_mask": torch.ones(1, 2)}, r"future_mask: expected a bool array"),
     ({"scores": t([[0.5, -0.1, 0.6]])}, r"scores: expected non-negative.*logits"),
     ({"scores": t([[0.0, 0.0, 0.0]])}, r"scores: expected a positive sum over the top 3"),

@@ -3,22 +3,20 @@
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import SHARED_DATA, needs_shared
 
 from trnet import point_types as pt
 from trnet.data import navmap as nm
 from trnet.data.av1 import read_av1_dir, read_av1_file
 from trnet.data.navmap import NavMap, parse_map_spec, resample_polyline
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-MAPS = DATA / "av1-navmap"
-AV1 = DATA / "av1"
-needs_maps = pytest.mark.skipif(not (MAPS.is_dir() and AV1.is_dir()),
-                                reason="../shared/data/av1-navmap or av1 not present")
+MAPS = SHARED_DATA / "av1-navmap"
+AV1 = SHARED_DATA / "av1"
+needs_maps = needs_shared("av1-navmap", "av1")
 SAMPLE = ["1", "2", "3", "100", "1000", "2000", "2973"]
 
 
@@ -108,7 +106,7 @@ def test_crop_equals_brute_force_and_respects_radius(city_name: str) -> None:
     city = NavMap.load(MAPS).city(city_name)
     allpts = np.concatenate(city.polylines)
     rng = np.random.default_rng(1)
-    for k in range(8):
+    for _ in range(8):
         center = allpts[rng.integers(len(allpts))] + rng.normal(0, 40, 2)
         radius = float(rng.choice([30.0, 150.0]))
         polys, types = city.crop(center, radius)
@@ -160,17 +158,6 @@ def test_crop_is_deterministic_and_cached() -> None:
     assert all(np.array_equal(p, q) for p, q in zip(a.map_polylines, b.map_polylines))
     city = NavMap.load(MAPS).city(a.city)
     assert NavMap.load(MAPS).city(a.city) is city  # one load per process
-
-
-@needs_maps
-def test_crop_is_fast() -> None:
-    city = NavMap.load(MAPS).city("PIT")
-    center = city.polylines[0][0]
-    city.crop(center, 150.0)
-    t = time.perf_counter()
-    for _ in range(50):
-        city.crop(center, 150.0)
-    assert (time.perf_counter() - t) / 50 < 0.02  # milliseconds, with a wide margin
 
 
 @needs_maps

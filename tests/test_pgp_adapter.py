@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+
+from trnet.adapter import resolve_adapter
 from trnet.adapters.pgp import (
     PGP,
     AggregatorConfig,
@@ -21,8 +23,6 @@ from trnet.adapters.pgp import (
 from trnet.adapters.pgp.batch import PGPBatch
 from trnet.adapters.pgp.decoder import TrajectoryClusterer
 from trnet.adapters.pgp.frames import agent_to_scene, from_agent_frame, to_agent_frame
-
-from trnet.adapter import resolve_adapter
 from trnet.types import SceneContext
 
 S = 60  # samples per agent, small for speed

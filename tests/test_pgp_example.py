@@ -9,15 +9,15 @@ from pathlib import Path
 
 import pytest
 import torch
+from helpers import SHARED_DATA, needs_shared
+
 from trnet.adapters.pgp import PGP, AggregatorConfig, DecoderConfig, PGPAdapter, PGPConfig
 from trnet.adapters.pgp.batch import build_pgp_batch
 from trnet.adapters.pgp.loss import PGPLoss, min_ade_k, pgp_loss, pi_bc
 
 REPO = Path(__file__).resolve().parents[1]
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-SN = DATA / "scenarionet"
-needs_data = pytest.mark.skipif(not (SN / "nuscenes_0").is_dir(),
-                                reason="../shared/data/scenarionet is absent")
+SN = SHARED_DATA / "scenarionet"
+needs_data = needs_shared("scenarionet/nuscenes_0")
 
 
 def load_example():
@@ -202,7 +202,7 @@ def test_adapter_reports_pgp_loss_in_training_mode_only():
 
 @needs_data
 def test_example_end_to_end_and_reproduced_by_the_cli(tmp_path):
-    from trnet import cli
+    from trnet.cli import main as cli
 
     ex = load_example()
     work, weights = tmp_path / "work", tmp_path / "weights"
@@ -241,9 +241,10 @@ def test_example_end_to_end_and_reproduced_by_the_cli(tmp_path):
     assert json.loads(res.read_text()) == out["heldout_cli_windows"]
 
 
+@pytest.mark.slow  # PGP over every window of the held-out scenes
 @needs_data
 def test_committed_weights_evaluate_through_the_cli(tmp_path):
-    from trnet import cli
+    from trnet.cli import main as cli
 
     weights = REPO / "examples" / "pgp" / "weights"
     if not (weights / "weights.json").is_file():

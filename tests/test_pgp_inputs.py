@@ -6,6 +6,8 @@ import math
 import numpy as np
 import pytest
 import torch
+
+from trnet import point_types as pt
 from trnet.adapters.pgp import (
     PGP,
     AggregatorConfig,
@@ -28,8 +30,6 @@ from trnet.adapters.pgp.lanegraph import (
     successor_edges,
     visited_edges,
 )
-
-from trnet import point_types as pt
 from trnet.data.scene import Scene
 
 
@@ -328,9 +328,8 @@ def test_builder_on_real_scenarionet_window(nuscenes_dir):
 
 
 def test_named_first_stage_round_trip(tmp_path):
-    from trnet.adapters.pgp import save_first_stage
-
     from trnet.adapter import load_first_stage
+    from trnet.adapters.pgp import save_first_stage
     cfg = PGPConfig(aggregator=AggregatorConfig(num_samples=30, horizon=4),
                     decoder=DecoderConfig(num_samples=30))
     save_first_stage(PGP(cfg), tmp_path / "fs", score_source="pgp_probs", seed=3, max_agents=8)

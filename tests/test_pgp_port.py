@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+
 from trnet.adapters.pgp import (
     PGP,
     AggregatorConfig,
@@ -127,7 +128,7 @@ def test_safetensors_round_trip_reproduces_outputs(tmp_path):
     assert torch.equal(a["traj"], b["traj"]) and torch.equal(a["probs"], b["probs"])
 
 
-# --- forward semantics -----------------------------------------------------------------------------
+# --- forward semantics ----------------------------------------------------------------------------
 def test_forward_shapes_determinism_and_no_input_mutation():
     m = PGP(small_config()).eval()
     x = synthetic_inputs(batch=3, seed=4)
@@ -254,7 +255,7 @@ def test_adjacency_is_symmetric_with_self_loops():
     assert torch.equal(adj, expected)
 
 
-# --- clustering ------------------------------------------------------------------------------------
+# --- clustering -----------------------------------------------------------------------------------
 def _reference_lloyd(x, k, init_idx, max_iter=100, tol=1e-4):
     """A plain float64 Lloyd loop with scikit-learn's stopping rules (reference)."""
     x = x.astype(np.float64)

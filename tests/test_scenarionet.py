@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import SHARED_DATA, needs_shared
 
 from trnet import point_types as pt
 from trnet.data.batch import collate
@@ -24,9 +25,8 @@ from trnet.data.scenarionet import (
 )
 from trnet.data.scene import SkipReport
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-SN = DATA / "scenarionet"
-needs_sn = pytest.mark.skipif(not SN.is_dir(), reason="../shared/data/scenarionet not present")
+SN = SHARED_DATA / "scenarionet"
+needs_sn = needs_shared("scenarionet")
 WAYMO = SN / "overpass" / "sd_waymo_v1.2_eb4b91b10ca94ff2.pkl"
 NUSC = SN / "nuscenes_0" / "sd_nuscenes_v1.0-mini_scene-0061.pkl"
 

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from helpers import random_inputs
+from helpers import make_cache, random_inputs
 
 from trnet import TRNet
 from trnet.evaluation import evaluators as ev
@@ -18,21 +18,6 @@ from trnet.training import jobs as training_jobs
 from trnet.training.loop import TrainConfig, epoch_indices
 
 REPO = Path(__file__).resolve().parents[1]
-
-
-def make_cache(path, scenes=12, seed=0):
-    def gen():
-        for k in range(scenes // 4):
-            p, s = random_inputs(B=4, N=3 + k, M=3, F=6, D=8, L=10 + 5 * k, seed=seed + k,
-                                 dtype=torch.float32)
-            tm = torch.zeros(4, 3 + k, dtype=torch.bool)
-            tm[:, 0] = True
-            p = p.replace(target_mask=tm)
-            fut = p.trajectories[:, :, 0] + 0.3
-            fm = torch.ones(fut.shape[:-1], dtype=torch.bool)
-            yield p, s, fut, fm, [f"s{k}_{b}" for b in range(4)]
-
-    return write_cache(gen(), path, meta={"what": "test"}, scenes_per_shard=5)
 
 
 def test_cache_round_trip_is_exact_and_lazy(tmp_path):
@@ -89,6 +74,7 @@ def test_epoch_indices_partition_across_ranks():
     assert epoch_indices(8, 0, 0, 0, 1) != epoch_indices(8, 1, 0, 0, 1)
 
 
+@pytest.mark.slow  # two torchrun processes
 def test_ddp_two_processes_end_with_identical_weights(tmp_path):
     make_cache(tmp_path / "cache")
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(REPO / "tests"))

@@ -18,10 +18,10 @@ import json
 from pathlib import Path
 
 import torch
-from trnet.adapters.baseline import BaselineConfig
-from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 
 from trnet import TRNet
+from trnet.adapters.baseline import BaselineConfig
+from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
 from trnet.evaluation import evaluators as ev
 from trnet.io import weights
@@ -62,7 +62,8 @@ def main() -> None:
         bcfg = BaselineConfig(use_map=map_spec is not None)
         tcfg = TrainConfig(epochs=args.first_epochs, batch_size=args.batch_size)
         if not (run / "first_stage" / "baseline.safetensors").is_file():
-            training_jobs.train_baseline([scenes[i] for i in train_idx], run, bcfg, tcfg, max_agents=32)
+            training_jobs.train_baseline([scenes[i] for i in train_idx], run, bcfg, tcfg,
+                                         max_agents=32)
             weights.write_weights_info(run, {"adapter": "baseline", "past": 20, "future": 30,
                                           "map": "navmap" if map_spec else None,
                                           "data": "av1 (first 2,400 sequences by id)",

@@ -7,8 +7,8 @@ commands it prints, ``--cli`` runs them).
 
 The split is trnet's (the CLI's ``--split``): the first 2,400 of the 2,900 AV1 sequences (id
 order) train and the last 500 are held out, as everywhere in trnet (80/20 for a ``--limit``);
-the head picks its epoch on every 10th training sequence (``training_jobs.train_head``). Both stages only
-ever see the training part.
+the head picks its epoch on every 10th training sequence (``training_jobs.train_head``). Both
+stages only ever see the training part.
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@ target chunking (``memory_budget_mb``) on and off.
 
 Writes a synthetic cache of dense urban scenes (200 agents, all targets, 20,000 map points, from
 :func:`trnet.latency.road_scene`), heads with the default config (D=64, M=6, F=30) at several
-budgets and in both attention modes, then runs each evaluation in a fresh process and reads its
+budgets, then runs each evaluation in a fresh process and reads its
 peak RSS (``ru_maxrss``). Prints a table and writes ``rss.json``.
 """
 
@@ -25,10 +25,9 @@ from trnet import TRNet, TRNetConfig
 from trnet.bench.latency import road_scene
 from trnet.io.cache import write_cache
 
-HEADS = {"edges, no budget": {"memory_budget_mb": None},
-         "edges, 1024 MiB budget": {"memory_budget_mb": 1024.0},
-         "edges, 256 MiB budget": {"memory_budget_mb": 256.0},
-         "dense (av1 caps), 1024 MiB budget": {"attention": "dense", "memory_budget_mb": 1024.0}}
+HEADS = {"no budget": {"memory_budget_mb": None},
+         "1024 MiB budget": {"memory_budget_mb": 1024.0},
+         "256 MiB budget": {"memory_budget_mb": 256.0}}
 
 
 def make_cache(path: Path, scenes: int) -> None:

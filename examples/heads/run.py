@@ -8,8 +8,8 @@ validation split that picks each head's epoch, ``trnet.training.carve_validation
 held out and only reported. Every head trains with the same recipe (``--epochs``, batch 32,
 AdamW 5e-4, cosine) and keeps its best validation epoch. The held-out table has paired
 bootstraps against the first stage and against today's head (``legacy``), and the per-target
-changes (``trnet.evaluation.evaluators.per_target_changes``). ``results.json`` and ``table.md`` go to ``--work``;
-every step resumes where it stopped.
+changes (``trnet.evaluation.evaluators.per_target_changes``). ``results.json`` and
+``table.md`` go to ``--work``; every step resumes where it stopped.
 """
 
 from __future__ import annotations
@@ -104,8 +104,8 @@ def main() -> None:
             cfg = SmartRefineConfig(feature_dim=i["feature_dim"], num_modes=i["num_modes"],
                                     horizon=i["horizon"])
         else:
-            cfg = training_jobs.head_config_for(cache, **variant_config(cache, name, args.score_head,
-                                                               args.radius, extra))
+            cfg = training_jobs.head_config_for(
+                cache, **variant_config(cache, name, args.score_head, args.radius, extra))
         if not (out / "trnet" / "trnet.safetensors").is_file():
             t0 = time.time()
             training_jobs.train_head(cache, out, cfg, TrainConfig(epochs=args.epochs,
@@ -150,7 +150,7 @@ def format_markdown(results: dict, k: int) -> str:
     for name, r in heads.items():
         p, t = r.get("paired", {}), r["per_target"]
 
-        def cell(metric: str) -> str:
+        def cell(metric: str, p: dict = p) -> str:
             if metric not in p:
                 return ""
             lo, hi = p[metric]["ci"]

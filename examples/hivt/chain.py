@@ -23,12 +23,12 @@ import sys
 from pathlib import Path
 
 import torch
-from trnet.adapters.hivt import HiVTAdapter
-from trnet.adapters.hivt.checkpoint import load_safetensors
-from trnet.adapters.hivt.first_stage import make_batcher
 
 import trnet
 from trnet import TRNet
+from trnet.adapters.hivt import HiVTAdapter
+from trnet.adapters.hivt.checkpoint import load_safetensors
+from trnet.adapters.hivt.first_stage import make_batcher
 from trnet.evaluation import evaluators as ev
 from trnet.io.cache import ProposalCache
 from trnet.training import jobs as training_jobs
@@ -66,13 +66,14 @@ def main() -> None:
         if not (cache_dir / "index.json").is_file():
             hivt = load_safetensors(Path(args.run) / "epochs" / f"{key}.safetensors").eval()
             first = trnet.FirstStage(hivt, HiVTAdapter(), make_batcher(20, 30))
-            training_jobs.build_cache(first, ordered, cache_dir, meta={"first_stage": f"hivt-64 {key}"},
-                             progress=False)
+            training_jobs.build_cache(first, ordered, cache_dir,
+                                      meta={"first_stage": f"hivt-64 {key}"}, progress=False)
         cache = ProposalCache(cache_dir)
         if not (out / "head" / "trnet" / "trnet.safetensors").is_file():
-            training_jobs.train_head(cache, out / "head", training_jobs.head_config_for(cache, **training_jobs.ABLATION_VARIANTS["both"]),
-                            TrainConfig(epochs=args.head_epochs, batch_size=32), indices=fit_idx,
-                            val_indices=val_idx, progress=False)
+            cfg = training_jobs.head_config_for(cache, **training_jobs.ABLATION_VARIANTS["both"])
+            training_jobs.train_head(cache, out / "head", cfg,
+                                     TrainConfig(epochs=args.head_epochs, batch_size=32),
+                                     indices=fit_idx, val_indices=val_idx, progress=False)
         head = TRNet.from_pretrained(out / "head" / "trnet")
         heldout = ev.evaluate_heads({"both": head}, cache, held_idx, pairs=())[0]["both"]
         fs_fit = ev.evaluate_cache(None, cache, fit_idx[::11][:200], paired=False)

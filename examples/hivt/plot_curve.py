@@ -31,7 +31,8 @@ def main(log_path: str, out: str, floor: float | None = None) -> None:
     b.plot(ep, [r["fit200_minFDE6"] for r in log], label="minFDE6 on 200 fitted sequences",
            ls="--")
     if floor is not None:
-        b.axhline(floor, color="grey", lw=1, label=f"constant-velocity floor, validation ({floor:.2f})")
+        b.axhline(floor, color="grey", lw=1,
+                  label=f"constant-velocity floor, validation ({floor:.2f})")
     b.set_yscale("log")
     b.set_xlabel("epoch")
     b.set_ylabel("minFDE6 (m), log scale")

@@ -23,10 +23,10 @@ import shutil
 from pathlib import Path
 
 import torch
-from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
-from trnet.adapters.hivt.first_stage import load_first_stage, make_batcher, save_first_stage
 
 from trnet import TRNet
+from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
+from trnet.adapters.hivt.first_stage import load_first_stage, make_batcher, save_first_stage
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
 from trnet.evaluation import evaluators as ev
 from trnet.io import weights
@@ -141,9 +141,9 @@ def main() -> None:
     for name in filter(None, args.variants.split(",")):
         out = work / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
-            training_jobs.train_head(cache, out, training_jobs.head_config_for(cache, **VARIANTS[name]),
-                            TrainConfig(epochs=args.head_epochs, batch_size=args.head_batch_size),
-                            indices=tr)
+            training_jobs.train_head(
+                cache, out, training_jobs.head_config_for(cache, **VARIANTS[name]),
+                TrainConfig(epochs=args.head_epochs, batch_size=args.head_batch_size), indices=tr)
         heads[name] = TRNet.from_pretrained(out / "trnet")
     if heads:  # one pass; paired bootstraps over the held-out targets: is a gap resolved?
         per_head, results["paired"] = ev.evaluate_heads(heads, cache, ho)

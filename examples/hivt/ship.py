@@ -29,12 +29,12 @@ import sys
 from pathlib import Path
 
 import torch
-from trnet.adapters.hivt import HiVTAdapter, save_first_stage
-from trnet.adapters.hivt.checkpoint import load_safetensors
-from trnet.adapters.hivt.first_stage import make_batcher
 
 import trnet
 from trnet import TRNet
+from trnet.adapters.hivt import HiVTAdapter, save_first_stage
+from trnet.adapters.hivt.checkpoint import load_safetensors
+from trnet.adapters.hivt.first_stage import make_batcher
 from trnet.data import batch as batching
 from trnet.evaluation import evaluators as ev
 from trnet.io import weights

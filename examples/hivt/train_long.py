@@ -24,7 +24,8 @@ Each epoch writes, under ``--work``:
 
 - ``hivt_train/train_state.safetensors``: model, optimizer, scheduler and RNG (atomic), from which
   a killed run resumes;
-- ``epochs/epoch-NNN.safetensors``: the model alone (2.6 MB), for the gain-along-checkpoints chain (chain.py);
+- ``epochs/epoch-NNN.safetensors``: the model alone (2.6 MB), for the gain-along-checkpoints
+  chain (chain.py);
 - ``hivt_train/log/epoch-NNN.json``: training loss, and HiVT's loss, minADE6, minFDE6, MR6 and
   minFDE1 on the validation split and on a fixed 200 of the fitted sequences (``fit200``: the
   in-sample side of the train/validation gap).
@@ -44,12 +45,12 @@ import time
 from pathlib import Path
 
 import torch
+
 from trnet.adapters.hivt import HiVT, HiVTAdapter, HiVTConfig
 from trnet.adapters.hivt.checkpoint import load_safetensors, save_safetensors
 from trnet.adapters.hivt.first_stage import make_batcher
 from trnet.adapters.hivt.graph import rotation_matrices
 from trnet.adapters.hivt.loss import hivt_training_loss
-
 from trnet.data.sources import AV1_SPLIT, load_scenes, split_scenes
 from trnet.evaluation.metrics import ForecastMetrics
 from trnet.io.checkpoint import atomic_write_text
@@ -103,8 +104,9 @@ def evaluate_hivt(model: HiVT, adapter: HiVTAdapter, scenes: list, batch_size: i
     for k in range(0, len(scenes), batch_size):
         inp = adapter.inputs(model, make_batch(scenes[k:k + batch_size]))
         y_hat, pi = model(inp)
-        loss_sum += float(hivt_training_loss(inp, y_hat, pi)["total"]) * len(scenes[k:k + batch_size])
-        n += len(scenes[k:k + batch_size])
+        size = len(scenes[k:k + batch_size])
+        loss_sum += float(hivt_training_loss(inp, y_hat, pi)["total"]) * size
+        n += size
         t = inp["target_nodes"]
         y = torch.bmm(inp["y"], rotation_matrices(inp["rotate_angles"]))[t]
         fmask = ~inp["padding_mask"][t, 20:]

@@ -38,6 +38,8 @@ from pathlib import Path
 from typing import Any
 
 import torch
+
+from trnet.adapter import load_first_stage as load_named
 from trnet.adapters.pgp import (
     PGP,
     AggregatorConfig,
@@ -51,8 +53,6 @@ from trnet.adapters.pgp import (
     save_first_stage,
 )
 from trnet.adapters.pgp.loss import PGPLoss
-
-from trnet.adapter import load_first_stage as load_named
 from trnet.data.scene import Scene
 from trnet.data.sources import load_scenes, split_key, split_scenes
 from trnet.evaluation import evaluators as ev

@@ -16,10 +16,10 @@ import json
 from pathlib import Path
 
 import torch
-from trnet.adapters.baseline import BaselineConfig
-from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 
 from trnet import TRNet
+from trnet.adapters.baseline import BaselineConfig
+from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 from trnet.data.sources import load_scenes, split_key, split_scenes
 from trnet.evaluation import evaluators as ev
 from trnet.io import weights
@@ -72,9 +72,9 @@ def main() -> None:
     for name, opts in VARIANTS.items():
         out = run / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
-            training_jobs.train_head(cache, out, training_jobs.head_config_for(cache, max_tube_points=64, **opts),
-                            TrainConfig(epochs=args.head_epochs, batch_size=args.batch_size),
-                            indices=tr)
+            training_jobs.train_head(
+                cache, out, training_jobs.head_config_for(cache, max_tube_points=64, **opts),
+                TrainConfig(epochs=args.head_epochs, batch_size=args.batch_size), indices=tr)
         head = TRNet.from_pretrained(out / "trnet")
         for conv, ks in (("argoverse", (6, 1)), ("nuscenes", (5, 10))):
             results[f"{name}_{conv}"] = ev.evaluate_cache(head, cache, ho, conv, ks)

@@ -23,9 +23,9 @@ import shutil
 from pathlib import Path
 
 import torch
-from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 
 from trnet import TRNet
+from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 from trnet.cli import demo
 from trnet.evaluation import evaluators as ev
 from trnet.io.cache import ProposalCache
@@ -59,10 +59,10 @@ def main() -> None:
     for name in VARIANTS:
         out = weights if name == "both" else work / f"head_{name}"
         if not (out / "trnet" / "trnet.safetensors").is_file():
-            training_jobs.train_head(oof, out, training_jobs.head_config_for(oof, **demo.HEAD_OPTIONS,
-                                                           **VARIANTS[name]),
-                            TrainConfig(epochs=args.epochs or demo.HEAD_EPOCHS, batch_size=32),
-                            progress=False, resume=True)
+            cfg = training_jobs.head_config_for(oof, **demo.HEAD_OPTIONS, **VARIANTS[name])
+            training_jobs.train_head(
+                oof, out, cfg, TrainConfig(epochs=args.epochs or demo.HEAD_EPOCHS, batch_size=32),
+                progress=False, resume=True)
         results[name] = ev.evaluate_cache(TRNet.from_pretrained(out / "trnet"), cache)
         print(name)
         print(ev.format_table(results[name]))

@@ -1,11 +1,9 @@
-"""``trnet bench --hivt``: HiVT-64 alone vs TwoStage(HiVT-64) on batches of 32 Argoverse-sized
-synthetic scenes (:func:`~trnet.adapters.hivt.synthetic.av1_sized_scenes`), same run, same
-threads. Both sides start from the same trnet ``Batch`` and include building HiVT's inputs."""
+"""``trnet bench --hivt``: HiVT-64 alone (the baseline) vs TwoStage(HiVT-64) on batches of 32
+Argoverse-sized synthetic scenes (:func:`~trnet.bench.synthetic.av1_sized_scenes`), same run,
+same threads, the sides taking turns (:func:`~trnet.bench.timing.best_of`). Both sides start
+from the same trnet ``Batch`` and include building HiVT's inputs."""
 
 from __future__ import annotations
-
-import time
-from collections.abc import Callable
 
 import torch
 
@@ -13,20 +11,7 @@ from trnet.adapters.hivt.adapter import HiVTAdapter
 from trnet.adapters.hivt.builder import build_from_batch
 from trnet.adapters.hivt.model import HiVT
 from trnet.bench.synthetic import av1_sized_scenes
-
-
-def _best_interleaved(fns: dict[str, Callable[[], object]], repeat: int) -> dict[str, float]:
-    """Best-of-``repeat`` wall time of each function, the functions taking turns (one warm-up
-    call each first), so that load from other processes hits them alike."""
-    for fn in fns.values():
-        fn()
-    best = {name: float("inf") for name in fns}
-    for _ in range(repeat):
-        for name, fn in fns.items():
-            t0 = time.perf_counter()
-            fn()
-            best[name] = min(best[name], time.perf_counter() - t0)
-    return best
+from trnet.bench.timing import best_of, ratio
 
 
 @torch.no_grad()
@@ -39,7 +24,7 @@ def run(batch_size: int = 32, repeat: int = 3, log=print) -> dict:  # type: igno
     two = TRNet.wrap(hivt).eval()
     batch = collate(av1_sized_scenes(batch_size), 20, 30)
     adapter = HiVTAdapter()
-    t = _best_interleaved({
+    t = best_of({
         "build": lambda: build_from_batch(batch),
         "hivt": lambda: hivt(build_from_batch(batch)),
         "adapter": lambda: adapter(hivt, batch),
@@ -48,7 +33,7 @@ def run(batch_size: int = 32, repeat: int = 3, log=print) -> dict:  # type: igno
     t_build, t_hivt, t_adapter, t_two = t["build"], t["hivt"], t["adapter"], t["two"]
     out = {"batch_size": batch_size, "threads": torch.get_num_threads(),
            "agents": int(batch.agent_mask.sum()), "build_s": t_build, "hivt_s": t_hivt,
-           "adapter_s": t_adapter, "two_stage_s": t_two, "ratio": t_two / t_hivt,
+           "adapter_s": t_adapter, "two_stage_s": t_two, "ratio": ratio(t_two, t_hivt),
            "hivt_ms_per_scene": t_hivt / batch_size * 1e3,
            "two_stage_ms_per_scene": t_two / batch_size * 1e3}
     log(f"  HiVT-64 alone (inputs built from the Batch): {t_hivt * 1e3:8.1f} ms per batch of "

@@ -1,15 +1,17 @@
 """``trnet bench --hivt-train``: HiVT-64 training steps in one process against the same steps
-split over ``torchrun`` processes (issue 11 §1), measured in one run.
+split over ``torchrun`` processes (issue 11 §1), measured in one run: the one process is the
+baseline of the ratio.
 
 Both sides train the same model (seed 0) on the same batches of 32 scenes with the same loss:
 with ``P`` processes each takes 32 / ``P`` scenes of a batch and
-:func:`trnet.train.global_mean` rebuilds the whole batch's means, so DDP's averaged gradient is
-the one-process gradient (up to the order of float additions; dropout draws its masks from each
-process's own stream). Each side runs in fresh processes with one thread each; every step is
-timed on rank 0 after the optimizer step, and each process's peak resident memory is read after
-every step (``ru_maxrss``), to show whether it stays flat.
+:func:`trnet.training.loop.global_mean` rebuilds the whole batch's means, so DDP's averaged
+gradient is the one-process gradient (up to the order of float additions; dropout draws its
+masks from each process's own stream). Each side runs in fresh processes with one thread each;
+every step is timed on rank 0 (:class:`~trnet.bench.timing.Stopwatch`) after the optimizer
+step, and each process's peak resident memory is read after every step (``ru_maxrss``), to show
+whether it stays flat.
 
-    python -m trnet.adapters.hivt.train_bench --steps 6 [--data av1:DIR --map navmap:DIR]
+    python -m trnet.bench.hivt_train --steps 6 [--data av1:DIR --map navmap:DIR]
 """
 
 from __future__ import annotations
@@ -21,10 +23,11 @@ import resource
 import subprocess
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 import torch
+
+from trnet.bench.timing import Stopwatch, ratio
 
 
 def _batches(data: str | None, map_source: str | None, steps: int, batch_size: int
@@ -66,9 +69,9 @@ def worker(args: argparse.Namespace) -> None:
     opt = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=1e-4)
     times, rss, build = [], [], []
     for k, scenes in enumerate(groups):
-        t0 = time.perf_counter()
+        step = Stopwatch().start()
         batch = make(scenes[rank::world])  # this process's share of batch k
-        build.append(time.perf_counter() - t0)
+        build.append(step.elapsed())
         adapter(runner, batch)
         parts = adapter.last_loss
         loss = global_mean([(parts["reg"], parts["reg_items"]), (parts["cls"], parts["cls_items"])])
@@ -79,7 +82,7 @@ def worker(args: argparse.Namespace) -> None:
                           if q.grad is not None}
         opt.step()
         if k >= args.warmup:
-            times.append(time.perf_counter() - t0)
+            times.append(step.elapsed())
         rss.append(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20)  # GiB
     peaks = [torch.tensor(rss)]
     if world > 1:
@@ -103,7 +106,7 @@ def worker(args: argparse.Namespace) -> None:
 
 
 def _side(processes: int, args: argparse.Namespace, out: Path, port: int) -> dict:
-    cmd = [sys.executable, "-m", "trnet.adapters.hivt.train_bench", "--worker",
+    cmd = [sys.executable, "-m", "trnet.bench.hivt_train", "--worker",
            "--out", str(out), "--steps", str(args.steps), "--warmup", str(args.warmup),
            "--batch-size", str(args.batch_size), "--dropout", str(args.dropout)]
     if args.data:
@@ -152,10 +155,10 @@ def run(steps: int = 6, warmup: int = 2, processes: int = 2, rounds: int = 2,
     one, many = med["1 process"], med[f"{processes} processes"]
     out = {"steps": steps, "warmup": warmup, "rounds": rounds, "batch_size": batch_size,
            "data": data or "synthetic AV1-sized scenes", "dropout": dropout,
-           "median_step_s": med, "speedup": one / many, "sides": sides,
+           "median_step_s": med, "speedup": ratio(one, many), "sides": sides,
            "max_relative_grad_diff": diff}
     log(f"  HiVT-64 training step, batch {batch_size}: 1 process {one:.3f} s, {processes} "
-        f"processes {many:.3f} s: {one / many:.2f}x"
+        f"processes {many:.3f} s: {out['speedup']:.2f}x"
         + (f"; first-step gradients differ by at most {diff:.2e} of the largest entry"
            if diff is not None else ""))
     return out

@@ -4,27 +4,27 @@ way it can run (issue 15 §3).
 Scenes are synthetic but shaped like real ones (:func:`road_scene`): map points along a grid of
 roads, agents on the roads heading along them, modes that fan out. Sizes: AV1 (40 agents, 3,000
 points) with 1 target and with all 40, and a dense urban scene (200 agents, 20,000 points, all
-targets). Runners, one table: eager edge lists, eager dense, ``torch.compile`` of the dense head
-(plain, and with inductor's ``freezing`` and ``cpp_wrapper``: the deployment settings), the
-exported program (``.pt2``, run by PyTorch op by op, and compiled ahead of time by AOTInductor,
-as C++ runs it) and onnxruntime; the graph runners run the default exported graph
-(:class:`trnet.export.DeployableHead`: the targets by index, so one target costs one target).
-Wall-clock percentiles are the headline; the
-median CPU time of the thread is printed beside them, since on a loaded machine wall time also
-counts the time the thread waited for a core.
+targets). Runners, one table: eager (the slot counts from the scene), ``torch.compile`` of the
+exported module (plain, and with inductor's ``freezing`` and ``cpp_wrapper``: the deployment
+settings), the exported program (``.pt2``, run by PyTorch op by op, and compiled ahead of time
+by AOTInductor, as C++ runs it) and onnxruntime; the graph runners run the default exported graph
+(:class:`trnet.deploy.export.DeployableHead`: the targets by index, so one target costs one
+target). Wall-clock percentiles (:func:`trnet.bench.timing.percentiles`) are the headline, with
+each runner's p50 over eager mode's (the baseline, measured in the same run); the median CPU
+time of the thread is printed beside them, since on a loaded machine wall time also counts the
+time the thread waited for a core.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 
 import torch
 
+from trnet.bench.timing import Stopwatch, percentiles, ratio
 from trnet.types import Proposals, SceneContext
 
 # (name, agents, points, targets, metres between map points)
@@ -72,26 +72,11 @@ def road_scene(N: int, L: int, M: int = 6, F: int = 30, D: int = 64, targets: in
     return p, scene
 
 
-def percentiles(fn: Callable[[], object], repeat: int, warmup: int = 2) -> dict:
-    """Wall-clock p50/p99 (ms) over ``repeat`` calls, and the median thread CPU time."""
-    for _ in range(warmup):
-        fn()
-    wall, cpu = [], []
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.thread_time()
-        fn()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.thread_time() - c0)
-    wall_t, cpu_t = torch.tensor(wall) * 1e3, torch.tensor(cpu) * 1e3
-    return {"p50_ms": float(wall_t.quantile(0.5)), "p99_ms": float(wall_t.quantile(0.99)),
-            "cpu_p50_ms": float(cpu_t.quantile(0.5)), "repeat": repeat}
-
-
 def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: bool = True,
         log=print) -> dict:
     """The latency table (see the module docstring); returns it as a dict."""
-    from trnet import TRNet, TRNetConfig
     from trnet.bench.neighbours import neighbour_sizes, summarise
+    from trnet.config import TRNetConfig
     from trnet.deploy.export import (
         PRESETS,
         DeployableHead,
@@ -103,36 +88,36 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
         load_compiled,
         load_program,
     )
+    from trnet.model.trnet import TRNet
 
     torch.set_num_threads(1)
     torch.manual_seed(0)
-    edges = TRNet(TRNetConfig(feature_dim=64, num_modes=6, horizon=30)).eval()
+    head = TRNet(TRNetConfig(feature_dim=64, num_modes=6, horizon=30)).eval()
     with torch.no_grad():  # move away from the identity, so that the diff column means something
         g = torch.Generator().manual_seed(0)
-        for q in edges.parameters():
+        for q in head.parameters():
             q.add_(torch.randn(q.shape, generator=g) * 0.02)
     caps = PRESETS[preset]
-    dense = TRNet(dataclasses.replace(edges.config, attention="dense", **caps)).eval()
-    dense.load_state_dict(edges.state_dict())
-    module = DeployableHead(edges, **caps)
+    module = DeployableHead(head, **caps)
     out: dict = {"threads": 1, "torch": torch.__version__, "caps": caps, "scenes": {}}
     with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        program_path = export_program(module, Path(tmp) / "head.pt2")
-        program = load_program(program_path)
-        out["export_program_s"] = time.perf_counter() - t0
+        with Stopwatch() as w:
+            program_path = export_program(module, Path(tmp) / "head.pt2")
+            program = load_program(program_path)
+        out["export_program_s"] = w.seconds
         aot: Callable | str = "not run (--no-compile)"
         if compile:
             try:
-                t0 = time.perf_counter()
-                aot = load_compiled(compile_program(program_path, Path(tmp) / "head_aot.pt2"))
-                out["compile_program_s"] = time.perf_counter() - t0
+                with Stopwatch() as w:
+                    aot = load_compiled(compile_program(program_path,
+                                                        Path(tmp) / "head_aot.pt2"))
+                out["compile_program_s"] = w.seconds
             except Exception as e:  # noqa: BLE001 - no C++ compiler, say why
                 aot = f"not run: {type(e).__name__}: {str(e)[:200]}"
         try:
-            t0 = time.perf_counter()
-            onnx = OnnxHead(export_onnx(module, Path(tmp) / "head.onnx"), threads=1)
-            out["export_onnx_s"] = time.perf_counter() - t0
+            with Stopwatch() as w:
+                onnx = OnnxHead(export_onnx(module, Path(tmp) / "head.onnx"), threads=1)
+            out["export_onnx_s"] = w.seconds
         except ImportError as e:
             onnx = f"not run: {e}"
     # the runners that take the graph's inputs; a string says why one does not run
@@ -148,16 +133,14 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
     for name, N, L, T, spacing in SCENES:
         p, s = road_scene(N, L, targets=T, spacing=spacing)
         x = graph_inputs(p, s)
-        sizes = summarise(neighbour_sizes(edges.config, p, s, all_agents=True),
+        sizes = summarise(neighbour_sizes(head.config, p, s, all_agents=True),
                           {"tube": [caps["tube_k"]], "group": [caps["group_k"]],
                            "candidates": [caps["tube_candidates"]]})
         rows: dict = {"sizes": sizes}
         reps = urban_repeat if N > 100 else repeat
         with torch.no_grad():
-            want = dense(p, s).trajectories[torch.arange(p.batch_size)[:, None], x[6]]
-            runners: dict[str, Callable | str] = {
-                "eager edges": lambda p=p, s=s: edges(p, s),
-                "eager dense": lambda p=p, s=s: dense(p, s)}
+            want = head(p, s).trajectories[torch.arange(p.batch_size)[:, None], x[6]]
+            runners: dict[str, Callable | str] = {"eager": lambda p=p, s=s: head(p, s)}
             runners.update({mode: fn if isinstance(fn, str) else (lambda f=fn, x=x: f(*x))
                             for mode, fn in graph.items()})
             for mode, call in runners.items():
@@ -165,17 +148,21 @@ def run(repeat: int = 50, urban_repeat: int = 10, preset: str = "av1", compile: 
                     rows[mode] = {"skipped": call}
                     continue
                 try:
-                    t0 = time.perf_counter()
-                    first = call()
-                    rows[mode] = {"first_call_s": time.perf_counter() - t0}
+                    with Stopwatch() as w:
+                        first = call()
+                    rows[mode] = {"first_call_s": w.seconds}
                     got = first[0] if isinstance(first, (tuple, list)) else first.trajectories
-                    if mode not in ("eager edges", "eager dense"):  # dense: the reference
-                        rows[mode]["max_diff_vs_eager_dense"] = float((got - want).abs().max())
+                    if mode != "eager":  # the reference (exact); the graphs' caps may cut
+                        rows[mode]["max_diff_vs_eager"] = float((got - want).abs().max())
                     rows[mode].update(percentiles(call, reps))
                 except Exception as e:  # noqa: BLE001 - report why a runner could not run
                     rows[mode] = {"skipped": f"{type(e).__name__}: {str(e)[:200]}"}
                     if mode in ("torch.compile", "compile, frozen"):  # do not recompile
                         graph[mode] = rows[mode]["skipped"]
+        base = rows["eager"].get("p50_ms")  # the baseline of every row's ratio
+        for mode, r in rows.items():
+            if mode != "sizes" and "p50_ms" in r and base is not None:
+                r["p50_vs_eager"] = ratio(r["p50_ms"], base)
         out["scenes"][name] = rows
         log(format_rows(name, rows))
     return out
@@ -192,7 +179,9 @@ def format_rows(name: str, rows: dict) -> str:
         else:
             lines.append(f"    {mode:<20} p50 {r['p50_ms']:8.2f} ms  p99 {r['p99_ms']:8.2f} ms  "
                          f"(cpu p50 {r['cpu_p50_ms']:8.2f} ms; first call "
-                         f"{r['first_call_s']:6.2f} s)")
+                         f"{r['first_call_s']:6.2f} s)"
+                         + (f"  {r['p50_vs_eager']:.2f}x eager"
+                            if "p50_vs_eager" in r else ""))
     return "\n".join(lines)
 
 

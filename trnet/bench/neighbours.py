@@ -1,14 +1,16 @@
-"""How big tubes and groups are on real data, and how often the dense mode's caps truncate them.
+"""How big tubes and groups are on real data, and how often the exported graph's caps
+truncate them (eager mode truncates nothing).
 
-    python -m trnet.neighbour_stats --cache CACHE --head DIR [--all-agents] [--limit N] [--json OUT]
+    python -m trnet.bench.neighbours --cache CACHE --head DIR [--all-agents] [--limit N] \
+        [--json OUT]
 
 For every target (or every valid agent, ``--all-agents``: the deployment case where each agent is
 refined) and each of its modes, counts with the head's first-stage settings: the points in the
 tube (``tube``), the grouped neighbour proposals (``group``), and per target the candidate points
-of :func:`trnet.dense.tube_lower_bound` (``candidates``) and the union of its modes' groups
-(``group_candidates``). :func:`summarise` gives quantiles and
-the share of rows above each cap. ``group_candidates`` counts per target the neighbour proposals
-grouped with any of its modes (the dense mode's ``group_candidates`` cap).
+of :func:`trnet.model.neighbours.tube_lower_bound` (``candidates``) and the union of its modes'
+groups (``group_candidates``). :func:`summarise` gives quantiles and the share of rows above
+each cap. ``group_candidates`` counts per target the neighbour proposals
+grouped with any of its modes (the exported graph's ``group_candidates`` cap).
 """
 
 from __future__ import annotations
@@ -31,8 +33,9 @@ QUANTILES = (0.5, 0.9, 0.95, 0.99, 1.0)
 def neighbour_sizes(cfg: TRNetConfig, p: Proposals, scene: SceneContext,
                     all_agents: bool = False, stage: int = 0) -> dict[str, Tensor]:
     """``{"tube": [R], "group": [R], "candidates": [T], "group_candidates": [T]}`` with
-    ``R = T*M`` rows (float), for the tube radius of cascade stage ``stage``; for ``stage > 0`` pass as ``p`` the proposals with
-    the previous stage's trajectories and scores (what that stage pools around)."""
+    ``R = T*M`` rows (float), for the tube radius of cascade stage ``stage``; for ``stage > 0``
+    pass as ``p`` the proposals with the previous stage's trajectories and scores (what that
+    stage pools around)."""
     assert p.agent_mask is not None and p.target_mask is not None
     b, n = (p.agent_mask if all_agents else p.target_mask).nonzero(as_tuple=True)
     traj = torch.where(p.agent_mask[..., None, None, None], p.trajectories, 0.0)
@@ -53,9 +56,10 @@ def neighbour_sizes(cfg: TRNetConfig, p: Proposals, scene: SceneContext,
 
 def selection_differs(cfg: TRNetConfig, p: Proposals, scene: SceneContext, k: int,
                       candidates: int, all_agents: bool = False) -> Tensor:
-    """``[T*M]`` bool: the dense mode's ``k`` tube points, from ``candidates`` per target, are not
-    the ``k`` nearest of the whole tube (what ``max_tube_points=k`` keeps). Compared by their
-    distances, so that equidistant points (duplicated map points) count as the same choice."""
+    """``[T*M]`` bool: the exported graph's ``k`` tube points, from ``candidates`` per target,
+    are not the ``k`` nearest of the whole tube (what ``max_tube_points=k`` keeps). Compared by
+    their distances, so that equidistant points (duplicated map points) count as the same
+    choice."""
     assert p.agent_mask is not None and p.target_mask is not None
     b, n = (p.agent_mask if all_agents else p.target_mask).nonzero(as_tuple=True)
     centre = p.origins[b, n][:, None]
@@ -99,7 +103,7 @@ def main(argv: Sequence[str] | None = None) -> dict:
     from trnet.io.cache import ProposalCache
     from trnet.model.trnet import TRNet
 
-    ap = argparse.ArgumentParser(prog="python -m trnet.neighbour_stats", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m trnet.bench.neighbours", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cache", required=True)
     ap.add_argument("--head", required=True, help="its tube radius and group settings")

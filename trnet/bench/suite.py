@@ -1,75 +1,74 @@
 """``trnet bench``: speed and memory of tube pooling and of TRNet, as ratios against baselines
-measured in the same run. Not a test: numbers go to ``docs/results.md``."""
+measured in the same run. Not a test: numbers go to ``docs/results.md``. Every time comes from
+:mod:`trnet.bench.timing`."""
 
 from __future__ import annotations
 
 import json
-import time
 from pathlib import Path
 
 import torch
 
 from trnet.bench.synthetic import av_like_proposals, random_scene
-from trnet.bench.timing import peak_extra_memory, timeit
-from trnet.model.masks import tube_mask
-
-
-def naive_tube_loop(traj: torch.Tensor, points: torch.Tensor, radius: float) -> torch.Tensor:
-    """Algorithm 1 as a per-waypoint loop: for every proposal and waypoint, the distances to all
-    points (vectorised over L only), OR-ed into the mask. ``[B,N,M,F,2]``, ``[B,L,2]``."""
-    B, N, M, F, _ = traj.shape
-    out = torch.zeros(B, N, M, points.shape[1], dtype=torch.bool)
-    for b in range(B):
-        pts = points[b]
-        for n in range(N):
-            for m in range(M):
-                row = out[b, n, m]
-                for f in range(F):
-                    row |= (pts - traj[b, n, m, f]).norm(dim=-1) < radius
-    return out
+from trnet.bench.timing import Stopwatch, best_of, peak_extra_memory, ratio
+from trnet.model.masks import tube_mask, tube_mask_reference
 
 
 # --------------------------------------------------------------------------------------------
 # Benchmarks
 # --------------------------------------------------------------------------------------------
+def loop_agents(B: int, N: int, M: int, L: int, loop_budget: int) -> int:
+    """How many agents the reference loop runs on: all ``N`` while ``B*N*M*L`` (proposal rows
+    times points) stays within ``loop_budget``, else ``N`` halved until it does (at least 1)."""
+    n = N
+    while n > 1 and B * n * M * L > loop_budget:
+        n //= 2
+    return n
+
+
 def bench_tube(sizes=(1_000, 10_000, 100_000), B=8, N=32, M=6, F=30, radius=20.0,
-               loop_rows_cap: int = 2_000_000, log=print) -> list[dict]:
-    """Tube pooling against the naive loop. The loop's time is measured on all ``B*N*M``
-    proposal rows while ``rows * L`` stays under ``loop_rows_cap`` (in units of 1k), and
-    otherwise on the first agents only and scaled by the row count (it is linear in rows;
-    the table says so)."""
+               loop_budget: int = 20_000_000, log=print) -> list[dict]:
+    """Tube pooling (:func:`~trnet.model.masks.tube_mask`) against Algorithm 1 as a loop
+    (:func:`~trnet.model.masks.tube_mask_reference`, the baseline), both in this run. The loop
+    runs on all ``B*N*M`` proposal rows while rows times points stays within ``loop_budget``
+    (:func:`loop_agents`), otherwise on the first agents only, its time scaled by the row count
+    (it is linear in rows; the table says so). Raises if the two masks differ anywhere."""
     p = av_like_proposals(B, N, M, F)
     rows = []
     prev = None
     for L in sizes:
-        s = random_scene(B, L)
-        pts = s.points
-        mask, mem = peak_extra_memory(lambda: tube_mask(p.trajectories, pts[:, None], radius))
-        t_vec = timeit(lambda: tube_mask(p.trajectories, pts[:, None], radius), repeat=3)
-        n_sub = N
-        while n_sub > 1 and B * n_sub * M * L > loop_rows_cap * 1000:
-            n_sub //= 2
-        sub = p.trajectories[:, :n_sub]
-        t0 = time.perf_counter()
-        ref = naive_tube_loop(sub, pts, radius)
-        t_loop = (time.perf_counter() - t0) * (N / n_sub)
-        assert torch.equal(ref, mask[:, :n_sub]), "tube_mask disagrees with the naive loop"
-        row = {"L": L, "vectorised_s": t_vec, "loop_s": t_loop, "speedup": t_loop / t_vec,
-               "peak_extra_MiB": mem, "loop_rows_measured": B * n_sub * M,
-               "fraction_in_tube": float(mask.float().mean()),
-               "time_growth_vs_prev": (t_vec / prev) if prev else None}
+        pts = random_scene(B, L).points
+
+        def vectorised(pts=pts):  # type: ignore[no-untyped-def]
+            return tube_mask(p.trajectories, pts[:, None], radius)
+
+        mask, mem = peak_extra_memory(vectorised)
+        t_vec = best_of({"vectorised": vectorised}, repeat=3)["vectorised"]
+        n_sub = loop_agents(B, N, M, L, loop_budget)
+        with Stopwatch() as w:
+            ref = tube_mask_reference(p.trajectories[:, :n_sub], pts, radius)
+        t_loop = w.seconds * (N / n_sub)
+        agree = torch.equal(ref, mask[:, :n_sub])
+        if not agree:
+            raise RuntimeError(f"bench_tube: tube_mask disagrees with tube_mask_reference at "
+                               f"L={L} on {int((ref != mask[:, :n_sub]).sum())} entries")
+        row = {"L": L, "vectorised_s": t_vec, "loop_s": t_loop, "speedup": ratio(t_loop, t_vec),
+               "masks_agree": agree, "peak_extra_MiB": mem, "loop_rows_measured": B * n_sub * M,
+               "rows": B * N * M, "fraction_in_tube": float(mask.float().mean()),
+               "time_growth_vs_prev": ratio(t_vec, prev) if prev else None}
         prev = t_vec
         rows.append(row)
+        extrapolated = "" if n_sub == N else f" (extrapolated from {n_sub} agents)"
         log(f"  tube L={L:>7}: vectorised {t_vec * 1e3:8.1f} ms | loop {t_loop:8.2f} s"
-            f"{'' if n_sub == N else ' (extrapolated from %d agents)' % n_sub} | speedup "
-            f"{row['speedup']:7.1f}x | peak extra {mem:7.1f} MiB | in-tube "
-            f"{row['fraction_in_tube']:.3f}")
+            f"{extrapolated} | speedup {row['speedup']:7.1f}x | peak extra {mem:7.1f} MiB | "
+            f"in-tube {row['fraction_in_tube']:.3f}")
     return rows
 
 
 def bench_trnet(B=32, N=40, L=3000, M=6, F=30, D=128, targets="one", log=print) -> dict:
     """TRNet forward and forward+backward throughput (scenes/s) at AV1-like sizes."""
-    from trnet import TRNet, TRNetConfig
+    from trnet.config import TRNetConfig
+    from trnet.model.trnet import TRNet
 
     p = av_like_proposals(B, N, M, F, D)
     if targets == "one":
@@ -91,15 +90,15 @@ def bench_trnet(B=32, N=40, L=3000, M=6, F=30, D=128, targets="one", log=print) 
         model.zero_grad(set_to_none=True)
         model.loss(model(p, s), future)["total"].backward()
 
-    t_f = timeit(fwd, repeat=3)
-    t_fb = timeit(fwd_bwd, repeat=3)
+    t = best_of({"forward": fwd, "forward_backward": fwd_bwd}, repeat=3)
+    t_f, t_fb = t["forward"], t["forward_backward"]
     out = {"B": B, "N": N, "L": L, "M": M, "F": F, "targets": targets,
            "forward_s": t_f, "forward_backward_s": t_fb,
            "forward_scenes_per_s": B / t_f, "train_scenes_per_s": B / t_fb,
-           "backward_over_forward": t_fb / t_f}
+           "backward_over_forward": ratio(t_fb, t_f)}
     log(f"  TRNet B={B} N={N} L={L} targets={targets}: forward {t_f * 1e3:7.1f} ms "
         f"({B / t_f:6.1f} scenes/s) | fwd+bwd {t_fb * 1e3:7.1f} ms ({B / t_fb:6.1f} scenes/s) | "
-        f"ratio {t_fb / t_f:.2f}x")
+        f"ratio {out['backward_over_forward']:.2f}x")
     return out
 
 
@@ -136,16 +135,18 @@ def bench_cache(cache_dir: str, head_dir: str, batch_size: int = 32, max_batches
             n += b.proposals.batch_size
         return n
 
-    t0 = time.perf_counter()
-    n = infer()
-    t_inf = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    train()
-    t_tr = time.perf_counter() - t0
+    with Stopwatch() as w_inf:
+        n = infer()
+    with Stopwatch() as w_tr:
+        train()
+    t_inf, t_tr = w_inf.seconds, w_tr.seconds
     out = {"cache": str(cache_dir), "scenes": n, "batch_size": batch_size,
-           "inference_scenes_per_s": n / t_inf, "train_scenes_per_s": n / t_tr}
+           "inference_s": t_inf, "train_s": t_tr,
+           "inference_scenes_per_s": n / t_inf, "train_scenes_per_s": n / t_tr,
+           "train_over_inference": ratio(t_tr, t_inf)}
     log(f"  cached proposals ({n} scenes, batch {batch_size}): inference "
-        f"{n / t_inf:7.1f} scenes/s | training {n / t_tr:7.1f} scenes/s")
+        f"{n / t_inf:7.1f} scenes/s | training {n / t_tr:7.1f} scenes/s | ratio "
+        f"{out['train_over_inference']:.2f}x")
     return out
 
 
@@ -155,30 +156,32 @@ def run(quick: bool = False, json_path: str | None = None, hivt: bool = False,
         map_source: str | None = None, log=print) -> dict:
     """``core``: the tube and TRNet benchmarks; ``hivt``: HiVT-64 alone vs TwoStage(HiVT-64);
     ``cache`` and ``head``: a head's throughput on cached proposals; ``latency``: the p50/p99
-    table of :mod:`trnet.latency` (batch 1, one thread); ``hivt_train``: HiVT-64 training
-    steps in one process against that many ``torchrun`` processes
-    (:mod:`trnet.adapters.hivt.train_bench`; real AV1 scenes with ``data``)."""
+    table of :mod:`trnet.bench.latency` (batch 1, one thread); ``hivt_train``: HiVT-64
+    training steps in one process against that many ``torchrun`` processes
+    (:mod:`trnet.bench.hivt_train`; real AV1 scenes with ``data``). ``quick``: smaller sizes,
+    fewer repetitions and a smaller budget for the tube loop."""
     torch.manual_seed(0)
     log(f"trnet bench (torch {torch.__version__}, {torch.get_num_threads()} threads)")
     results: dict = {"threads": torch.get_num_threads(), "torch": torch.__version__}
     if core:
         log("1. Tube pooling, B=8 N=32 M=6 F=30 tau=20 m, points uniform over 200 m x 200 m")
         results["tube"] = bench_tube(
-            sizes=(1_000, 10_000) if quick else (1_000, 10_000, 100_000), log=log)
+            sizes=(1_000, 10_000) if quick else (1_000, 10_000, 100_000),
+            loop_budget=2_000_000 if quick else 20_000_000, log=log)
         log("2. TRNet forward/backward, AV1-like sizes")
         results["trnet"] = [bench_trnet(targets="one", log=log)]
         if not quick:
             results["trnet"].append(bench_trnet(targets="all", log=log))
     if hivt:
         log("3. HiVT-64 alone vs TwoStage(HiVT-64), batch 32 Argoverse-sized scenes")
-        from trnet.adapters.hivt import bench as hivt_bench  # type: ignore[attr-defined]
+        from trnet.bench import hivt as hivt_bench
 
-        results["hivt"] = hivt_bench.run(log=log)
+        results["hivt"] = hivt_bench.run(repeat=2 if quick else 3, log=log)
     if hivt_train:
         log(f"3b. HiVT-64 training, batch 32: one process against {hivt_train} processes")
-        from trnet.adapters.hivt import train_bench  # type: ignore[attr-defined]
+        from trnet.bench import hivt_train
 
-        results["hivt_train"] = train_bench.run(
+        results["hivt_train"] = hivt_train.run(
             steps=3 if quick else 6, rounds=1 if quick else 2, processes=hivt_train, data=data,
             map_source=map_source, log=log)
     if cache and head:
