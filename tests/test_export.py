@@ -11,10 +11,10 @@ from pathlib import Path
 import pytest
 import torch
 from helpers import perturb
-from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 
 from trnet import TRNet, TRNetConfig
 from trnet.adapter import load_first_stage
+from trnet.adapters.baseline import load_first_stage as baseline_first_stage
 from trnet.deploy.export import (
     DeployableHead,
     MaskDeployableHead,
@@ -72,32 +72,52 @@ def eager(head: TRNet, inputs) -> tuple[torch.Tensor, ...]:
                  for x, f in zip(rows, fill))
 
 
-def small_head() -> TRNet:
+# Caps that the synthetic inputs below exceed (so the graph truncates), and caps that none of
+# them exceeds (N <= 9 agents of 3 modes: at most 24 grouped proposals; tubes of a 60 m square
+# of at most 300 points), where the graph must equal the eager head.
+CUT = {"tube_k": 12, "group_k": 6, "tube_candidates": 24, "group_candidates": 12}
+WHOLE = {"tube_k": 96, "group_k": 24, "tube_candidates": 192, "group_candidates": 24}
+
+
+def small_head(caps: dict = CUT) -> TRNet:
     torch.manual_seed(0)
     cfg = TRNetConfig(16, 3, 8, d_model=32, num_heads=4, tube_radius=[8.0, 5.0], num_stages=2,
-                      group_distance=6.0, attention="dense", tube_k=12, group_k=6,
-                      tube_candidates=24, group_candidates=12)
+                      group_distance=6.0, **caps)
     return perturb(TRNet(cfg)).eval()
+
+
+def graph_eager(head: TRNet, inputs) -> tuple[torch.Tensor, ...]:
+    """The exported module run eagerly (the same code and caps as the graph)."""
+    module = (DeployableHead if len(inputs) == 11 else MaskDeployableHead)(head)
+    with torch.no_grad():
+        return module(*inputs)
+
+
+def export_and_load(head: TRNet, path: Path, **kw) -> tuple[TRNet, dict]:
+    """``head`` and its exported runners, loaded once (loading a program takes seconds)."""
+    paths = export(head, path, **kw)
+    return head, {"program": load_program(paths["program"]), "onnx": OnnxHead(paths["onnx"])}
 
 
 @pytest.fixture(scope="module")
 def exported(tmp_path_factory):
-    head = small_head()
-    return head, export(head, tmp_path_factory.mktemp("export") / "head.pt2", targets="mask")
+    return export_and_load(small_head(WHOLE), tmp_path_factory.mktemp("export") / "head.pt2",
+                           targets="mask")
 
 
 @pytest.fixture(scope="module")
 def exported_index(tmp_path_factory):
-    head = small_head()
-    return head, export(head, tmp_path_factory.mktemp("export_index") / "head.pt2")
+    return export_and_load(small_head(CUT), tmp_path_factory.mktemp("export_index") / "head.pt2")
 
 
 @pytest.mark.parametrize("B,N,T,L", [(2, 5, 3, 64), (1, 1, 1, 1), (1, 9, 1, 300), (3, 2, 4, 7),
                                      (2, 6, 6, 40)])
 def test_index_program_and_onnx_reproduce_the_eager_head(exported_index, B, N, T, L):
-    """The default graph: only the listed targets are refined; padded rows, padded agents, a
-    target listed twice and an out-of-range index are all handled."""
-    head, paths = exported_index
+    """The default graph, with caps these inputs exceed: only the listed targets are refined;
+    padded rows, padded agents, a target listed twice and an out-of-range index are all handled
+    as the module handles them eagerly (which test_index_and_mask_forms_agree ties to the mask
+    form, and the mask form to the eager head)."""
+    head, run = exported_index
     g = torch.Generator().manual_seed(B * 10 + N)
     x = list(example_inputs(head, B=B, N=N, L=L, seed=B * 100 + N, targets="index", T=T))
     x[6] = torch.randint(0, N, (B, T), generator=g)  # repeats when T > N or by chance
@@ -109,9 +129,8 @@ def test_index_program_and_onnx_reproduce_the_eager_head(exported_index, B, N, T
         x[6][-1, -1] = N + 3  # out of range: an invalid row
     x[10] = x[10].clone()
     x[10][:, -1] = L == 1
-    want = eager(head, x)
-    got_program = load_program(paths["program"])(*x)
-    got_onnx = OnnxHead(paths["onnx"])(*x)
+    want = graph_eager(head, x)
+    got_program, got_onnx = run["program"](*x), run["onnx"](*x)
     assert got_program[0].shape == (B, T, 3, 8, 2)
     assert close(want, got_program), max_diff(want, got_program)
     assert close(want, got_onnx), max_diff(want, got_onnx)
@@ -123,9 +142,11 @@ needs_compiler = pytest.mark.skipif(
 
 
 @needs_compiler
+@pytest.mark.slow  # torch.compile (inductor) of the whole module: tens of seconds
 def test_compiled_deployable_head_reproduces_the_eager_head():
-    """``torch.compile`` of the exported module (inductor, where :func:`trnet.dense.materialise`
-    is an opaque op) gives the eager head's outputs on two scene sizes."""
+    """``torch.compile`` of the exported module (inductor, where
+    :func:`trnet.model.neighbours.materialise` is an opaque op) gives the module's eager outputs
+    on two scene sizes."""
     head = small_head()
     module = DeployableHead(head).eval()
     compiled = torch.compile(module, fullgraph=True, dynamic=False)
@@ -135,7 +156,7 @@ def test_compiled_deployable_head_reproduces_the_eager_head():
         x[5][-1, -1] = False  # a padded agent
         with torch.no_grad():
             got = compiled(*x)
-        want = eager(head, x)
+        want = graph_eager(head, x)
         assert close(want, got), max_diff(want, got)
 
 
@@ -151,7 +172,7 @@ def test_program_compiled_by_aotinductor_reproduces_the_eager_head(tmp_path):
         x = list(example_inputs(head, B=B, N=N, L=L, seed=3 * N, targets="index", T=T))
         with torch.no_grad():
             got = run(*x)
-        want = eager(head, x)
+        want = graph_eager(head, x)
         assert close(want, got), max_diff(want, got)
 
 
@@ -186,9 +207,12 @@ def test_index_and_mask_forms_agree():
     assert torch.equal(rows[3][~valid], torch.full_like(rows[3][~valid], 1 / 3))
 
 
+@pytest.mark.slow  # a second export (a minute); the default graph's export is tested above
 @pytest.mark.parametrize("B,N,L", [(2, 5, 64), (1, 1, 1), (1, 9, 300), (3, 2, 7)])
 def test_program_and_onnx_reproduce_the_eager_head(exported, B, N, L):
-    head, paths = exported
+    """With caps these inputs never exceed, the graph equals the eager head (slots sized by the
+    batch)."""
+    head, run = exported
     x = list(example_inputs(head, B=B, N=N, L=L, seed=B * 100 + N, targets="mask"))
     x[6] = torch.rand(B, N, generator=torch.Generator().manual_seed(N)) < 0.6  # some targets
     x[5] = x[5].clone()
@@ -196,8 +220,7 @@ def test_program_and_onnx_reproduce_the_eager_head(exported, B, N, L):
     x[9] = x[9].clone()
     x[9][:, -1] = L == 1  # a padded point
     want = eager(head, x)
-    got_program = load_program(paths["program"])(*x)
-    got_onnx = OnnxHead(paths["onnx"])(*x)
+    got_program, got_onnx = run["program"](*x), run["onnx"](*x)
     assert close(want, got_program), max_diff(want, got_program)
     assert close(want, got_onnx), max_diff(want, got_onnx)
     keep = ~(x[6] & x[5])  # non-targets pass through, padded agents come back zeroed
@@ -205,14 +228,21 @@ def test_program_and_onnx_reproduce_the_eager_head(exported, B, N, L):
     assert torch.equal(got_program[0][keep], passed[keep])
 
 
-def test_deployable_head_runs_an_edge_mode_head_in_the_dense_mode():
+def test_deployable_head_takes_its_caps_and_equals_eager_below_them():
+    from trnet.bench.neighbours import neighbour_sizes
+
     torch.manual_seed(1)
     head = perturb(TRNet(TRNetConfig(16, 3, 8, d_model=32, num_heads=4, tube_radius=8.0)))
     module = MaskDeployableHead(head, tube_k=64, group_k=16, tube_candidates=64)
-    assert module.config.attention == "dense" and head.config.attention == "edges"
+    assert (module.caps.tube_k, module.caps.group_k, module.caps.tube_candidates,
+            module.caps.group_candidates) == (64, 16, 64, 32)
     x = example_inputs(head, B=2, N=4, L=60, targets="mask")
+    p = Proposals(*x[:6], x[6] & x[5])
+    sizes = neighbour_sizes(head.config, p, SceneContext(*x[7:]), all_agents=True)
+    assert sizes["tube"].max() <= 64 and sizes["candidates"].max() <= 64  # nothing cut
+    assert sizes["group"].max() <= 16 and sizes["group_candidates"].max() <= 32
     with torch.no_grad():
-        assert close(eager(head, x), module(*x))  # nothing truncated at these caps
+        assert close(eager(head, x), module(*x))
 
 
 def test_cli_export_writes_the_program(tmp_path):
@@ -255,7 +285,7 @@ def caps_without_truncation(head: TRNet, p: Proposals, scene: SceneContext) -> d
 
 def check_real_batch(head: TRNet, p: Proposals, scene: SceneContext, tmp_path: Path) -> dict:
     caps = caps_without_truncation(head, p, scene)
-    if head.config.max_tube_points is not None:  # dense with K = max_tube_points is that head
+    if head.config.max_tube_points is not None:  # a tube keeps min(tube_k, max_tube_points)
         caps["tube_k"] = head.config.max_tube_points
         caps["tube_candidates"] = max(caps["tube_candidates"], caps["tube_k"])
     paths = export(head, tmp_path / "real.pt2", **caps)
@@ -263,7 +293,7 @@ def check_real_batch(head: TRNet, p: Proposals, scene: SceneContext, tmp_path: P
     report = {"caps": caps}
     for name, tm in (("targets", p.target_mask), ("all_agents", p.agent_mask)):
         x = graph_inputs(p.replace(target_mask=tm), scene)
-        want = eager(head, x)  # the committed head as it is (edge lists)
+        want = eager(head, x)  # the committed head as it is (eager: slots sized by the batch)
         a, b = program(*x), onnx(*x)
         report[name] = {"program": max_diff(want, a), "onnx": max_diff(want, b)}
         assert close(want, a) and close(want, b), report
@@ -290,9 +320,10 @@ def test_exported_hivt_head_reproduces_it_on_real_av1_batches(shared_data, tmp_p
 def test_exported_pgp_head_reproduces_it_on_real_nuscenes_batches(shared_data, tmp_path):
     from trnet.data.sources import load_scenes
     from trnet.io.cache import ProposalCache
+    from trnet.io.weights import read_weights_info
 
     weights = REPO / "examples" / "pgp" / "weights"
-    info = weights.read_weights_info(weights)
+    info = read_weights_info(weights)
     first = load_first_stage("pgp", weights / "first_stage")
     scenes, _ = load_scenes(f"scenarionet:{shared_data / 'scenarionet' / 'nuscenes_0'}",
                             past=info["past"], future=info["future"], limit=1, progress=False)
@@ -307,7 +338,7 @@ def test_presets_are_valid_configs():
     from trnet.deploy.export import PRESETS
 
     for caps in PRESETS.values():
-        dataclasses.replace(TRNetConfig(16, 3, 8), attention="dense", **caps)
+        dataclasses.replace(TRNetConfig(16, 3, 8), **caps)
 
 
 @pytest.mark.slow

@@ -42,9 +42,10 @@ def test_rotation_translation_equivariance(angle, shift):
     assert (r0.trajectories - p.trajectories).abs().max() > 1e-2
 
 
-def test_padding_agents_and_points_changes_nothing():
+@pytest.mark.parametrize("max_tube_points", [None, 2])  # shared candidates, per-mode slots
+def test_padding_agents_and_points_changes_nothing(max_tube_points):
     p, s = random_inputs(B=1, N=3, L=30, seed=5)
-    m = make_model(p)
+    m = make_model(p, max_tube_points=max_tube_points)
     B, N = 1, 3
     garbage = float("nan")
     pad = 2
@@ -78,9 +79,10 @@ def test_batching_with_another_scene_changes_nothing():
     assert torch.allclose(both.logits[:1], first.logits, atol=1e-10)
 
 
-def test_permuting_agents_and_points_permutes_output():
+@pytest.mark.parametrize("max_tube_points", [None, 2])
+def test_permuting_agents_and_points_permutes_output(max_tube_points):
     p, s = random_inputs(B=1, N=5, L=50, seed=11)
-    m = make_model(p)
+    m = make_model(p, max_tube_points=max_tube_points)
     perm = torch.tensor([3, 0, 4, 1, 2])
     pperm = torch.randperm(50, generator=torch.Generator().manual_seed(0))
     p2 = Proposals(p.trajectories[:, perm], p.scores[:, perm], p.features[:, perm],
@@ -198,28 +200,3 @@ def test_overfits_a_known_correction():
     assert final < -1.0, (first, final)  # Laplace NLL well below its start (~4)
     assert after < 0.5 * before, (before, after)
 
-
-def test_max_tube_points_keeps_the_nearest_points_of_each_tube():
-    from trnet.model.frames import rotation
-    from trnet.model.masks import tube_mask_reference
-
-    p, s = random_inputs(B=1, N=2, M=3, L=80, seed=4)
-    m = make_model(p, max_tube_points=4)
-    b, n = p.target_mask.nonzero(as_tuple=True)
-    o, rot = p.origins[b, n], rotation(p.headings[b, n])
-    own = p.trajectories[b, n]
-    _, _, edge_pair, query, offset = m.stages[0]._tube_edges(own, o, rot, b, s)
-    inside = tube_mask_reference(p.trajectories, s.points, m.config.tube_radius)[0]  # [N,M,L]
-    d = (s.points[0][None, None, :, None] - p.trajectories[0][:, :, None]).norm(dim=-1).amin(-1)
-    counts = torch.bincount(query, minlength=2 * 3)
-    for t in range(2):
-        for mode in range(3):
-            want = min(4, int(inside[t, mode].sum()))
-            assert int(counts[t * 3 + mode]) == want
-            got = (offset[query == t * 3 + mode, 2] * m.config.tube_radius).sort().values
-            nearest = d[t, mode][inside[t, mode]].sort().values[:want]
-            assert torch.allclose(got, nearest, atol=1e-9)
-    # with an unreachable cap the output equals the uncapped model's
-    m_all, m_cap = make_model(p), make_model(p, max_tube_points=10_000)
-    with torch.no_grad():
-        assert torch.allclose(m_all(p, s).trajectories, m_cap(p, s).trajectories, atol=1e-10)

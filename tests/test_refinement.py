@@ -3,7 +3,7 @@ cascade refines its own output stage by stage."""
 
 from __future__ import annotations
 
-import json
+import dataclasses
 
 import pytest
 import torch
@@ -11,8 +11,8 @@ from helpers import perturb, random_inputs
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-import trnet.model as model_mod
 from trnet import TRNet, TRNetConfig
+from trnet.model import neighbours
 from trnet.model.masks import tube_mask
 
 
@@ -121,23 +121,27 @@ def test_stage_k_pools_around_stage_k_minus_1_output(monkeypatch):
     p, s = random_inputs(seed=6)
     m = perturb(head(p, num_stages=3, tube_radius=[9.0, 6.0, 4.0]), seed=2).eval()
     calls = []
-    real = model_mod._tube_mask_grouped
+    real = neighbours.tube_slots
 
-    def spy(traj, pts, pmask, radius, window):
-        out = real(traj, pts, pmask, radius, window)
-        calls.append((traj.clone(), radius, out))
+    def spy(traj, cand_pts, cand_ok, radius, k, static):
+        out = real(traj, cand_pts, cand_ok, radius, k, static)
+        calls.append((traj.clone(), radius, cand_pts, cand_ok, out[0]))
         return out
 
-    monkeypatch.setattr(model_mod, "_tube_mask_grouped", spy)
+    monkeypatch.setattr(neighbours, "tube_slots", spy)
     with torch.no_grad():
         r = m(p, s)
     assert [c[1] for c in calls] == [9.0, 6.0, 4.0]
     b, n = p.target_mask.nonzero(as_tuple=True)
+    o = p.origins[b, n]
     inputs = [p.trajectories] + [st_out.trajectories for st_out in r.stages[:-1]]
-    for (traj, radius, mask), expected_in in zip(calls, inputs):
-        assert torch.equal(traj, expected_in[b, n])
-        ref = tube_mask(expected_in[b, n], s.points[b], radius, s.point_mask[b])
-        assert torch.equal(mask, ref)
+    for (traj, radius, cand, ok, mask), expected_in in zip(calls, inputs):
+        # the search runs in each target's frame, centred on its current position
+        assert torch.allclose(traj, expected_in[b, n] - o[:, None, None], atol=1e-12)
+        ref = tube_mask(expected_in[b, n], s.points[b], radius, s.point_mask[b])  # [T,M,L]
+        assert torch.equal(mask.sum(-1), ref.sum(-1))  # every tube whole, nothing else
+        d = (cand[:, None, :, None] - traj[:, :, None]).norm(dim=-1).amin(-1)  # [T,M,P]
+        assert bool((d[mask] < radius).all()) and bool(ok[:, None].expand_as(mask)[mask].all())
     # and the stages really differ, so the check above is not vacuous
     assert (r.stages[1].trajectories - r.stages[0].trajectories).abs().max() > 1e-3
 
@@ -150,10 +154,12 @@ def test_cascade_loss_has_a_term_per_stage():
     assert set(out) == {"total", "reg", "cls", "stage0", "stage1"}
     assert torch.allclose(out["total"], 0.5 * out["stage0"] + out["stage1"])
     out["total"].backward()
-    assert all(q.grad is not None for q in m.stages[1].parameters() if q.requires_grad)
+    # (the attention's key biases shift all of a query's logits alike, so the slots skip them)
+    assert all(q.grad is not None for n, q in m.stages[1].named_parameters()
+               if q.requires_grad and not n.endswith("lin_k.bias"))
 
 
-def test_config_checks_and_legacy_defaults(tmp_path):
+def test_config_checks():
     base = dict(feature_dim=8, num_modes=3, horizon=5)
     with pytest.raises(ValueError, match="tube_radius.*one value per stage"):
         TRNetConfig(**base, num_stages=2, tube_radius=[5.0])
@@ -163,35 +169,31 @@ def test_config_checks_and_legacy_defaults(tmp_path):
         TRNetConfig(**base, score_head="softmax")
     with pytest.raises(ValueError, match="stage_loss_weights"):
         TRNetConfig(**base, num_stages=2, stage_loss_weights=[1.0])
-    # a config saved before these fields existed keeps the behaviour it was trained with
-    path = tmp_path / "old.json"
-    path.write_text(json.dumps(base))
-    old = TRNetConfig.load(path)
-    assert (old.identity_init, old.score_head, old.num_stages) == (False, "concat", 1)
+    with pytest.raises(ValueError, match=r"missing required TRNetConfig fields \['num_modes', "
+                                         r"'horizon'\]"):
+        TRNetConfig.from_dict({"feature_dim": 8})
     assert TRNetConfig(**base).identity_init  # new heads start at the identity
 
 
-def test_a_head_saved_before_the_cascade_loads(tmp_path):
-    """The state-dict layout before ``stages`` (top-level layers) still loads, to the same
-    outputs."""
-    from trnet.io.checkpoint import CONFIG_NAME, WEIGHTS_NAME, save_tensors
+OPTIONAL_FIELDS = sorted(f.name for f in dataclasses.fields(TRNetConfig)
+                         if f.default is not dataclasses.MISSING)
 
-    p, s = random_inputs(seed=8)
-    new = perturb(head(p, identity_init=False), seed=4).eval()
-    legacy = {}
-    for k, v in new.state_dict().items():
-        k = k[len("stages.0."):]
-        legacy[k.replace("cls_head.net.", "cls_head.")] = v
-    d = tmp_path / "legacy"
-    d.mkdir()
-    cfg = {k: v for k, v in new.config.to_dict().items()
-           if k not in ("identity_init", "score_head", "num_stages", "stage_loss_weights")}
-    (d / CONFIG_NAME).write_text(json.dumps(cfg))
-    save_tensors(d / WEIGHTS_NAME, legacy, metadata={"format": "trnet-head"})
-    loaded = TRNet.from_pretrained(d).double().eval()
-    with torch.no_grad():  # the file holds float32 weights
-        assert torch.allclose(loaded(p, s).trajectories, new.float().double()(p, s).trajectories,
-                              atol=1e-9)
+
+@settings(max_examples=25, deadline=None)
+@given(left_out=st.sets(st.sampled_from(OPTIONAL_FIELDS)))
+def test_a_config_leaving_out_optional_fields_gets_todays_defaults(left_out):
+    """No per-field legacy defaults: an optional field a config leaves out takes the default of
+    today's TRNetConfig (a config must state every field whose value it needs)."""
+    stated = TRNetConfig(8, 3, 5, d_model=32, num_heads=4, identity_init=False,
+                         score_head="per_mode", num_stages=2, tube_radius=[20.0, 5.0],
+                         max_tube_points=16, memory_budget_mb=None).to_dict()
+    today = TRNetConfig(8, 3, 5).to_dict()
+    d = {k: v for k, v in stated.items() if k not in left_out}
+    if "num_stages" in left_out and isinstance(d.get("tube_radius"), list):
+        d["tube_radius"] = 20.0  # one value per stage of the default single stage
+    got = TRNetConfig.from_dict(d).to_dict()
+    for k in OPTIONAL_FIELDS:
+        assert got[k] == (today[k] if k in left_out else d[k]), k
 
 
 def test_validate_catches_the_common_frame_mistakes():

@@ -3,9 +3,11 @@
     trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask]
                  [--tube-k K] [--group-k G] [--tube-candidates P] [--group-candidates Q] [--aot]
 
-The exported graph is :class:`DeployableHead`: the head in the dense mode (:mod:`trnet.dense`)
-with plain tensors in and out, so that no shape depends on the data. Two ways to name the
-targets (``targets=``):
+The exported graph is :class:`DeployableHead`: the head with fixed slot counts (the caps
+``tube_k``, ``group_k``, ``tube_candidates``, ``group_candidates``; :mod:`trnet.model.neighbours`)
+and plain tensors in and out, so that no shape depends on the data. Eager mode runs the same code
+with the counts taken from the data; the two agree exactly when no tube or group of a batch
+exceeds its cap. Two ways to name the targets (``targets=``):
 
 * ``"index"`` (the default): ``target_index [B,T]`` and ``target_valid [B,T]``; only those ``T``
   agents are refined and the outputs are theirs, ``[B,T,...]``. The cost follows ``T``, so one
@@ -27,7 +29,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from trnet.model.frames import rotation, to_scene
+from trnet.frames import rotation, to_scene
+from trnet.model.stage import SlotCaps
 from trnet.model.trnet import TRNet, zero_padding
 from trnet.types import Proposals, SceneContext
 
@@ -38,7 +41,8 @@ INDEX_INPUT_NAMES = ("trajectories", "scores", "features", "origins", "headings"
                      "point_mask")  # targets="index"
 TARGET_MODES = ("index", "mask")
 OUTPUT_NAMES = ("refined_trajectories", "scales", "logits", "refined_scores")
-# Dense-mode caps per dataset, from the tube and group sizes measured on real data (deploy.md).
+# The exported graph's caps per dataset, from the tube and group sizes measured on real data
+# (deploy.md).
 PRESETS: dict[str, dict[str, int]] = {
     "av1": {"tube_k": 64, "group_k": 48, "tube_candidates": 128, "group_candidates": 96},
     "nuscenes": {"tube_k": 64, "group_k": 64, "tube_candidates": 1024, "group_candidates": 128},
@@ -65,9 +69,10 @@ class DeployableHead(nn.Module):
 
     def __init__(self, head: TRNet, **caps: Any) -> None:
         super().__init__()
-        cfg = dataclasses.replace(head.config, attention="dense", memory_budget_mb=None, **caps)
+        cfg = dataclasses.replace(head.config, memory_budget_mb=None, **caps)
         self.head = TRNet(cfg)
         self.head.load_state_dict(head.state_dict(), strict=True)
+        self.caps = SlotCaps.of(cfg)  # every stage's slot counts, fixed
         self.eval()
 
     @property
@@ -96,7 +101,7 @@ class DeployableHead(nn.Module):
         w_idx = write.reshape(-1)
         for k, stage in enumerate(self.head.stages):
             loc, scale, logits_t = stage(traj, scores, feats, headings, am, b_idx, n_idx, o, rot,
-                                         scene, attention="dense")
+                                         scene, caps=self.caps)
             refined = to_scene(loc, o, rot)  # [B*T,M,F,2]
             refined_scores = logits_t.softmax(-1)
             if k + 1 < len(self.head.stages):  # the next stage pools around this output
@@ -138,7 +143,7 @@ class MaskDeployableHead(DeployableHead):
         sel = target[..., None, None, None]
         for stage in self.head.stages:
             loc, scale, logits_t = stage(traj, scores, feats, headings, am, b_idx, n_idx, o, rot,
-                                         scene, attention="dense")
+                                         scene, caps=self.caps)
             refined = to_scene(loc, o, rot).reshape(B, N, M, F, 2)
             logits = torch.where(target[..., None], logits_t.reshape(B, N, M),
                                  scores.clamp_min(1e-12).log())
@@ -150,7 +155,7 @@ class MaskDeployableHead(DeployableHead):
 
 def deployable(head: TRNet, targets: str = "index", **caps: Any) -> DeployableHead:
     """:class:`DeployableHead` (``targets="index"``) or :class:`MaskDeployableHead`
-    (``"mask"``) of ``head``, with the dense-mode ``caps``."""
+    (``"mask"``) of ``head``, with the graph's slot ``caps`` (``tube_k=...``)."""
     if targets not in TARGET_MODES:
         raise ValueError(f"deployable(targets): expected one of {TARGET_MODES}, got "
                          f"{targets!r}")
@@ -313,7 +318,7 @@ def export(head: TRNet | str | Path, out: str | Path, onnx: bool = True,
     Args:
         head: a :class:`~trnet.TRNet` or a folder written by ``save_pretrained``.
         out: ``FILE.pt2`` (or any name; ``.pt2`` and ``.onnx`` are put on it).
-        preset: dense-mode caps of :data:`PRESETS` (``"av1"``, ``"nuscenes"``); default the
+        preset: the graph's caps from :data:`PRESETS` (``"av1"``, ``"nuscenes"``); default the
             head's own ``tube_k``, ``group_k``, ``tube_candidates``, ``group_candidates``.
         targets: ``"index"`` (:class:`DeployableHead`, the default) or ``"mask"``
             (:class:`MaskDeployableHead`).

@@ -19,7 +19,9 @@ def mlp(d_in: int, d_hidden: int, d_out: int) -> nn.Sequential:
 
 
 class GatedCrossAttention(nn.Module):
-    """Cross-attention from queries to an edge list of keys, with HiVT's gate (Eq. 1-7).
+    """Cross-attention with HiVT's gate (Eq. 1-7): :meth:`forward_dense` over masked slots
+    (TRNet's TQSA and PIA), :meth:`forward` over an edge list of keys (the bundled baseline first
+    stage and SmartRefine).
 
     ``lambda = sigmoid(f W_input + A W_hidden)``, ``t = lambda * f W_gate + (1 - lambda) * A``,
     then an output projection with dropout and a residual, and a pre-norm FFN with residual.
@@ -53,7 +55,7 @@ class GatedCrossAttention(nn.Module):
                       mask: Tensor) -> Tensor:
         """``x [T*M,d]`` queries, ``M`` per row; keys/values ``sum_i lin_k(u_i)``/``sum_i
         lin_v(u_i)`` of ``u_i [T,P,d_i]`` or ``[T,M,P,d_i]`` over the slots ``mask [T,M,P]``
-        (:func:`trnet.dense.dense_attention`) -> ``[T*M,d]``."""
+        (:func:`trnet.model.neighbours.dense_attention`) -> ``[T*M,d]``."""
         f = self.norm_q(x)
         q = rearrange(self.lin_q(f), "(t m) (h c) -> t m h c", m=mask.shape[1], h=self.heads)
         attn = dense.dense_attention(q, parts, mask)
@@ -83,59 +85,45 @@ class TubeQuerySceneAttention(nn.Module):
             self.edge_v = nn.Linear(3, d, bias=False)
         self.attn = GatedCrossAttention(d, cfg.num_heads, cfg.dropout)
 
-    def forward(self, x: Tensor, pair_pos: Tensor, pair_type: Tensor, edge_pair: Tensor,
-                edge_query: Tensor, edge_offset: Tensor | None) -> Tensor:
-        """``x [Q,d]``; ``pair_pos [P,2]``/``pair_type [P]`` the (target, point) pairs in any tube
-        of their target, in its frame; ``edge_pair``/``edge_query [E]``; ``edge_offset [E,3]``."""
-        psi = self.norm_kv(self.point_proj(pair_pos) + self.type_embed(pair_type))
-        k, v = self.lin_k(psi)[edge_pair], self.lin_v(psi)[edge_pair]
-        if self.edge_features and edge_offset is not None:
-            k = k + self.edge_k(edge_offset)
-            v = v + self.edge_v(edge_offset)
-        return self.attn(x, k, v, edge_query)
-
-    def forward_dense(self, x: Tensor, pos: Tensor, types: Tensor, offset: Tensor | None,
-                      mask: Tensor) -> Tensor:
+    def forward(self, x: Tensor, pos: Tensor, types: Tensor, offset: Tensor | None,
+                mask: Tensor, slot: Tensor | None = None) -> Tensor:
         """``x [T*M,d]``; each target's ``P`` candidate points: ``pos [T,P,2]`` in its frame,
-        ``types [T,P]``; per mode ``offset [T,M,P,3]`` and ``mask [T,M,P]`` (the mode's
-        ``tube_k`` nearest tube points)."""
+        ``types [T,P]``. Per mode, over ``S`` slots: ``mask [T,M,S]`` (its tube points) and
+        ``offset [T,M,S,3]``; the slots are the ``P`` candidates themselves (``slot`` None) or
+        the mode's own ``slot [T,M,K]`` into them."""
         psi = self.norm_kv(dense.small_linear(self.point_proj, pos) + self.type_embed(types))
+        if slot is not None:  # [T,P,d] -> the mode's slots [T,M,K,d]
+            T, M, K = slot.shape
+            psi = torch.gather(psi, 1, slot.reshape(T, M * K, 1).expand(-1, -1, psi.shape[-1]))
+            psi = psi.reshape(T, M, K, psi.shape[-1])
         parts = [(self.lin_k, self.lin_v, psi)]
         if self.edge_features and offset is not None:
             parts.append((self.edge_k, self.edge_v, offset))
         return self.attn.forward_dense(x, parts, mask)
 
 
+# Waypoints of a neighbour's proposal that PIA's keys carry (evenly spaced, ending at the last).
+NEIGHBOUR_SAMPLES = 6
+
+
 class ProposalInteractionAttention(nn.Module):
-    """PIA: each proposal attends to the neighbours' proposals grouped with it."""
+    """PIA: each proposal attends to the neighbours' proposals grouped with it. A key is the
+    neighbour proposal's feature plus an embedding of its :data:`NEIGHBOUR_SAMPLES` waypoints and
+    heading in the target's frame (an agent-centric feature, as HiVT's, says nothing about where
+    the neighbour is)."""
 
     def __init__(self, cfg: TRNetConfig) -> None:
         super().__init__()
         d = cfg.d_model
-        self.relative = cfg.relative_neighbours
-        if self.relative:  # neighbour's waypoints and heading in the target's frame
-            self.rel_embed = mlp(2 * cfg.neighbour_samples + 2, d, d)
+        self.rel_embed = mlp(2 * NEIGHBOUR_SAMPLES + 2, d, d)
         self.norm_kv = nn.LayerNorm(d)
         self.lin_k = nn.Linear(d, d)
         self.lin_v = nn.Linear(d, d)
         self.attn = GatedCrossAttention(d, cfg.num_heads, cfg.dropout)
 
-    def forward(self, x: Tensor, key_feat: Tensor, edge_query: Tensor,
-                edge_rel: Tensor | None) -> Tensor:
-        """``x [Q,d]``; ``key_feat [E,d]`` projected neighbour features; ``edge_rel [E,2S+2]``."""
-        kv = key_feat
-        if self.relative and edge_rel is not None:
-            kv = kv + self.rel_embed(edge_rel)
-        kv = self.norm_kv(kv)
-        return self.attn(x, self.lin_k(kv), self.lin_v(kv), edge_query)
-
-    def forward_dense(self, x: Tensor, key_feat: Tensor, rel: Tensor | None,
-                      mask: Tensor) -> Tensor:
+    def forward(self, x: Tensor, key_feat: Tensor, rel: Tensor, mask: Tensor) -> Tensor:
         """``x [T*M,d]``; each target's ``Q`` candidate neighbour proposals: ``key_feat
         [T,Q,d]``, ``rel [T,Q,2S+2]`` (both shared by the target's ``M`` modes); ``mask
         [T,M,Q]``, the candidates each mode attends to."""
-        kv = key_feat
-        if self.relative and rel is not None:
-            kv = kv + self.rel_embed(rel)
-        kv = self.norm_kv(kv)  # [T,Q,d]
+        kv = self.norm_kv(key_feat + self.rel_embed(rel))  # [T,Q,d]
         return self.attn.forward_dense(x, [(self.lin_k, self.lin_v, kv)], mask)

@@ -14,7 +14,12 @@ Both masks are exact, and both avoid materialising a ``[..., M, F, L]`` float te
 
 :func:`edge_softmax` and :func:`edge_attention` run attention over an explicit edge list (query
 index, key index), so that every query attends to exactly the keys in its tube or group and never
-to padding. An empty group gives a zero attention value, never a NaN.
+to padding. An empty group gives a zero attention value, never a NaN. :func:`rank_within` ranks
+entries within their groups.
+
+TRNet's stages attend over slots (:mod:`trnet.model.neighbours`), which compute the same tubes and
+groups; the masks here serve the neighbourhood statistics (:mod:`trnet.bench.neighbours`) and the
+tests' edge-list oracle, and the edge attention the bundled baseline first stage and SmartRefine.
 """
 
 from __future__ import annotations
@@ -325,6 +330,18 @@ def group_mask_reference(trajectories: Tensor, scores: Tensor, distance: float,
 # --------------------------------------------------------------------------------------------
 # Attention over edge lists
 # --------------------------------------------------------------------------------------------
+def rank_within(group: Tensor, value: Tensor, num_groups: int) -> Tensor:
+    """Rank of each entry's ``value`` among the entries of its ``group`` (0 = smallest)."""
+    if group.numel() == 0:
+        return group
+    order = torch.argsort(group.double() * (float(value.max()) + 1.0) + value.double())
+    counts = torch.bincount(group, minlength=num_groups)
+    first = torch.cumsum(counts, 0) - counts
+    rank = torch.empty_like(group)
+    rank[order] = torch.arange(group.numel(), device=group.device) - first[group[order]]
+    return rank
+
+
 def edge_softmax(logits: Tensor, index: Tensor, num_groups: int) -> Tensor:
     """Softmax of ``logits [E,H]`` within groups ``index [E]`` (values in ``[0, num_groups)``)."""
     if logits.shape[0] == 0:

@@ -1,27 +1,34 @@
-"""The static-shape mode (``TRNetConfig.attention = "dense"``): fixed-K neighbours and masked
-attention over them.
+"""The neighbourhoods TRNet attends over, as slots, and masked attention over them.
 
-Every tensor here has a shape fixed by the ``T`` targets, ``M`` modes, ``F`` steps, ``N`` agents,
-``L`` map points and the caps ``K`` (``tube_k``), ``G`` (``group_k``), ``P``
-(``tube_candidates``) and ``Q`` (``group_candidates``); no shape depends on the data's values, so
-a stage built from these functions exports (``torch.export``, ONNX) with dynamic batch, agents,
-targets and map points.
+One implementation serves eager training, evaluation and export. Each target gets ``P``
+candidate map points and ``Q`` candidate neighbour proposals; each mode attends to its tube
+points and grouped proposals among them through a mask (or, for a tube capped by
+``max_tube_points`` when that is cheaper, through ``K`` slots of its own). The slot counts come
+from the data in eager mode and from fixed caps in an exported graph:
+
+* eager (``caps=None`` in :meth:`trnet.model.stage.RefinementStage.forward`): ``P`` and ``Q`` are
+  the largest candidate counts of the targets at hand, and every tube and group is kept whole
+  (a tube at most its ``max_tube_points`` nearest points): nothing is truncated, so the result
+  is exactly Algorithms 1 and 2. Shapes depend on the data (one host sync per count).
+* exported (``torch.export``, ONNX; :class:`trnet.deploy.export.DeployableHead`): the caps ``K``
+  (``tube_k``), ``G`` (``group_k``), ``P`` (``tube_candidates``) and ``Q``
+  (``group_candidates``) fix every shape, so the graph has dynamic batch, agents, targets and map
+  points and no data-dependent shape; a tube or group beyond its cap keeps its nearest members.
 
 Memory: no ``[T,M,F,L]`` tensor is ever built. Distances are running minima over the small static
 axes (window centres, waypoints), in eager mode in blocks of at most :data:`BLOCK_ELEMENTS`
 entries, so the largest temporaries are ``[T,L]``, ``[T,M,P]``, ``[T,M,N*M]`` and those blocks.
 
-* :func:`nearest_tube_points`: each proposal's ``K`` nearest map points inside its tube (by the
-  distance to the proposal's nearest waypoint, as ``max_tube_points`` ranks them). A cheap lower
-  bound (window disks of all ``M`` modes) first keeps each target's ``P`` best candidates; when no
-  target has more than ``P`` points with a lower bound inside the radius, and no tube more than
-  ``K`` points, the result is exactly the edge-list tube.
-* :func:`group_candidates` / :func:`select_group`: each target's ``Q`` candidate neighbour
-  proposals (``group_candidates``: those grouped with any of its modes, nearest first), and per
-  mode a mask of its ``G`` nearest grouped ones (Algorithm 2's condition, ranked by the same
-  min-over-steps distance). Keys and values are computed once per (target, candidate), shared
-  by the target's modes; exact when no target has more than ``Q`` grouped proposals and no mode
-  more than ``G``. :func:`nearest_group_proposals` is the same selection as slots.
+* :func:`tube_candidates` / :func:`tube_slots`: each target's candidate points (a cheap lower
+  bound of the distance over all ``M`` modes, six window disks per mode), then each proposal's
+  tube among them (the exact distance to its nearest waypoint), or its ``K`` nearest tube points
+  (as ``max_tube_points`` ranks them). :func:`nearest_tube_points` is the same selection as
+  slots (for statistics and tests).
+* :func:`group_distances` / :func:`group_candidates` / :func:`select_group`: each target's
+  candidate neighbour proposals (those grouped with any of its modes, nearest first), and per
+  mode a mask of the grouped ones (Algorithm 2's condition; with a cap, its ``G`` nearest by the
+  same min-over-steps distance). Keys and values are computed once per (target, candidate),
+  shared by the target's modes. :func:`nearest_group_proposals` is the same selection as slots.
 * :func:`dense_attention`: attention of each query over its slots, with a mask, computed without
   projecting every slot's key and value (see its docstring).
 """
@@ -212,25 +219,63 @@ def _gather_points(points: Tensor, index: Tensor) -> Tensor:
 
 
 def tube_candidates(traj: Tensor, points: Tensor, point_mask: Tensor, radius: float,
-                    candidates: int) -> tuple[Tensor, Tensor, Tensor]:
+                    candidates: int | None) -> tuple[Tensor, Tensor, Tensor]:
     """Each target's ``P`` candidate points: the valid points with the smallest
     :func:`tube_lower_bound`, among those whose bound is inside the radius.
 
     Args: ``traj [T,M,F,2]``; ``points [T,L,2]`` in the same frame (any frame: distances only; one
-    centred on the target keeps float error small); ``point_mask [T,L]``; ``candidates``: ``P``.
+    centred on the target keeps float error small); ``point_mask [T,L]``; ``candidates``: ``P``,
+    or ``None`` for as many as the target with the most has (at least 1; eager mode only: a
+    shape taken from the data).
 
     Returns ``index [T,P]`` into ``L`` (0 where empty), ``ok [T,P]`` and the points ``[T,P,2]``
-    (zero where empty). Every point of every tube of a target is a candidate unless more than
-    ``P`` points pass the bound."""
-    # Pad L by P invalid points so that top-P always exists (also for L < P or L == 0).
-    pts = _pad(points, candidates, 1, 0.0)
-    ok = _pad(point_mask, candidates, 1, False)
-    lb = tube_lower_bound(traj, pts)  # [T,L+P]
-    lb = torch.where(ok & (lb < radius + MARGIN), lb, torch.inf)
+    (zero where empty), nearest first (so ``ok`` is a prefix of each row). Every point of every
+    tube of a target is a candidate unless more than ``P`` points pass the bound."""
+    lb = tube_lower_bound(traj, points)  # [T,L]
+    passes = point_mask & (lb < radius + MARGIN)
+    if candidates is None:
+        candidates = max(1, int(passes.sum(1).max())) if passes.numel() else 1
+    pts = points
+    if torch.compiler.is_exporting() or candidates > points.shape[1]:
+        # pad L by P invalid points so that top-P always exists (also for L < P or L == 0)
+        pts, lb = _pad(points, candidates, 1, 0.0), _pad(lb, candidates, 1, torch.inf)
+        passes = _pad(passes, candidates, 1, False)
+    lb = torch.where(passes, lb, torch.inf)
     lb_c, cand = lb.topk(candidates, dim=1, largest=False)  # [T,P]
     cand_ok = torch.isfinite(lb_c)
     cand_pts = torch.where(cand_ok[..., None], _gather_points(pts, cand), 0.0)
     return torch.where(cand_ok, cand, 0), cand_ok, cand_pts
+
+
+def tube_slots(traj: Tensor, cand_pts: Tensor, cand_ok: Tensor, radius: float, k: int | None,
+               static: bool) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Each proposal's tube among its target's candidates, or its ``k`` nearest tube points.
+
+    ``traj [T,M,F,2]``, ``cand_pts [T,P,2]``, ``cand_ok [T,P]`` (:func:`tube_candidates`).
+    ``k``: the most points a tube keeps (``None``: all). ``static``: ``k`` is a fixed cap and
+    every shape is fixed by it (an exported graph); otherwise (eager) the tubes are kept whole
+    when none exceeds ``k``, and ``k`` slots are used only where one does.
+
+    Returns ``(mask, nearest, slot)``: with ``slot = None``, ``mask [T,M,P]`` says which
+    candidates are each mode's (kept) tube points and ``nearest [T,M,P]`` each candidate's
+    nearest waypoint of the mode (the first on a tie); with ``slot [T,M,K]`` (into ``P``, used
+    when ``M*K < P``: fewer slots than the shared candidates) the mode's own ``K`` slots, nearest
+    first, ``mask [T,M,K]`` the filled ones and ``nearest [T,M,K]``. A point is in the tube iff
+    its squared distance to a waypoint is below ``radius**2`` (:func:`trnet.model.masks.tube_mask`
+    decides the same)."""
+    M, P = traj.shape[1], cand_pts.shape[1]
+    d2, nearest = nearest_waypoint(traj, cand_pts[:, None].expand(-1, M, -1, -1))  # [T,M,P]
+    inside = cand_ok[:, None] & (d2 < radius * radius)
+    if not static and (k is None or inside.numel() == 0 or int(inside.sum(-1).max()) <= k):
+        return inside, nearest, None  # nothing to cut
+    assert k is not None
+    k = min(k, P)
+    d2_k, slot = torch.where(inside, d2, torch.inf).topk(k, dim=2, largest=False)  # [T,M,K]
+    kept = torch.isfinite(d2_k)
+    if M * k < P:  # empty slots point at candidate 0 (so a prefix of the candidates holds all)
+        return (kept, torch.where(kept, torch.gather(nearest, 2, slot), 0),
+                torch.where(kept, slot, 0))
+    return torch.zeros_like(inside).scatter(2, slot, kept), nearest, None
 
 
 def select_nearest(traj: Tensor, cand_pts: Tensor, cand_ok: Tensor, radius: float, k: int
@@ -238,9 +283,7 @@ def select_nearest(traj: Tensor, cand_pts: Tensor, cand_ok: Tensor, radius: floa
     """Which candidates are each proposal's ``k`` nearest tube points.
 
     ``traj [T,M,F,2]``, ``cand_pts [T,P,2]``, ``cand_ok [T,P]`` -> ``selected [T,M,P]`` bool,
-    ``dist [T,M,P]`` (to the nearest waypoint) and ``nearest [T,M,P]`` (that waypoint's index).
-    A point is in the tube iff its squared distance to a waypoint is below ``radius**2``, as
-    :func:`trnet.ops.tube_mask` decides."""
+    ``dist [T,M,P]`` (to the nearest waypoint) and ``nearest [T,M,P]`` (that waypoint's index)."""
     M = traj.shape[1]
     d2, nearest = nearest_waypoint(traj, cand_pts[:, None].expand(-1, M, -1, -1))  # [T,M,P]
     inside = cand_ok[:, None] & (d2 < radius * radius)
@@ -304,16 +347,21 @@ def group_distances(own: Tensor, traj: Tensor, scores: Tensor, agent_mask: Tenso
     return torch.where(ok & (best < distance * distance), best, torch.inf)
 
 
-def group_candidates(d2: Tensor, candidates: int) -> tuple[Tensor, Tensor]:
+def group_candidates(d2: Tensor, candidates: int | None) -> tuple[Tensor, Tensor]:
     """Each target's ``Q`` (``candidates``) candidate neighbour proposals: those grouped with any
-    of its modes, nearest first (by the distance to the nearest of its modes).
+    of its modes, nearest first (by the distance to the nearest of its modes). ``None``: as many
+    as the target with the most has (at least 1; eager mode only).
 
     ``d2 [T,M,N*M]`` from :func:`group_distances` -> ``index [T,Q]`` into ``N*M`` (0 where
     empty) and ``d2_c [T,M,Q]``, the candidates' distances per mode (``inf`` where a mode does not
     group it, and in every empty slot). Every grouped proposal of a target is a candidate unless
     more than ``Q`` are."""
-    d2 = _pad(d2, candidates, 2, torch.inf)  # top-Q always exists
-    lb, index = d2.amin(1).topk(candidates, dim=1, largest=False)  # [T,Q]
+    lb = d2.amin(1)  # [T,N*M]
+    if candidates is None:  # as many as the most of any target (<= N*M: no padding needed)
+        candidates = max(1, int(torch.isfinite(lb).sum(1).max())) if lb.numel() else 1
+    if torch.compiler.is_exporting() or candidates > d2.shape[2]:
+        d2, lb = _pad(d2, candidates, 2, torch.inf), _pad(lb, candidates, 1, torch.inf)
+    lb, index = lb.topk(candidates, dim=1, largest=False)  # [T,Q]
     ok = torch.isfinite(lb)
     index = torch.where(ok, index, 0)
     d2_c = torch.gather(d2, 2, index[:, None].expand(-1, d2.shape[1], -1))
@@ -400,8 +448,3 @@ def dense_attention(q: Tensor, parts: Sequence[tuple[nn.Linear, nn.Linear, Tenso
         out = part if out is None else out + part
     assert out is not None
     return out
-
-
-def flatten_slots(x: Tensor) -> Tensor:
-    """``[T,M,K,...]`` -> ``[T*M,K,...]`` (one row per query)."""
-    return rearrange(x, "t m k ... -> (t m) k ...")

@@ -156,8 +156,9 @@ class TRNet(Head):
             nb = stage.neighbourhood(traj, scores, am, b_idx[rows], n_idx[rows], o[rows], scene)
             sub = self.target_chunk(N, L, nb.sizes())
             assert sub is not None
-            for j in range(0, b_idx[rows].shape[0], sub):
-                part = slice(i + j, i + j + sub)
+            n = b_idx[rows].shape[0]
+            for j in range(0, n, sub):
+                part = slice(i + j, i + min(j + sub, n))
                 parts.append(stage(traj, scores, feats, headings, am, b_idx[part], n_idx[part],
                                    o[part], rot[part], scene, nb=nb.rows(j, j + sub)))
         loc, scale, logits = (torch.cat(x, 0) for x in zip(*parts))
