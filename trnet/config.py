@@ -1,14 +1,82 @@
-"""``TRNetConfig``: every hyperparameter of a TRNet head, validated; its JSON form (and the
-``"head_type": "trnet"`` it carries) is :class:`trnet.heads.base.HeadConfig`'s."""
+"""Head configs: :class:`HeadConfig`, the JSON form every head config shares (with the
+``"head_type"`` that names its head), and :class:`TRNetConfig`, every hyperparameter of a TRNet
+head, validated."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 from dataclasses import dataclass
-from typing import Any
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar
 
-from trnet.heads.base import HeadConfig
 from trnet.point_types import NUM_POINT_TYPES
+
+if TYPE_CHECKING:
+    from typing_extensions import Self
+
+HEAD_TYPE_KEY = "head_type"  # the config JSON's key that names the head
+
+
+class HeadConfig:
+    """Base of the head configs (dataclasses): their JSON form.
+
+    ``to_dict()`` is the dataclass's fields plus ``"head_type"`` (the subclass's
+    :attr:`head_type`); :meth:`from_dict` reverses it. A dict must give every required field
+    (those without a default); an optional field it leaves out takes today's default (there are
+    no per-field legacy defaults); an unknown field, or a ``head_type`` of another head, is
+    refused, naming it.
+    """
+
+    head_type: ClassVar[str]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {HEAD_TYPE_KEY: self.head_type,
+                **dataclasses.asdict(self)}  # type: ignore[call-overload]
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: str = "config") -> Self:
+        """``d`` (``to_dict()``'s form; ``head_type`` may be left out) -> a config.
+
+        Raises ``ValueError`` naming the field: a ``head_type`` other than this class's, an
+        unknown field, a missing required one (and the dataclass's own checks)."""
+        name = cls.__name__
+        if not isinstance(d, dict):  # a file's content: ValueError, as for bad JSON
+            raise ValueError(  # noqa: TRY004
+                f"{source}: expected a JSON object ({name}), got {type(d).__name__}")
+        d = dict(d)
+        head_type = d.pop(HEAD_TYPE_KEY, cls.head_type)
+        if head_type != cls.head_type:
+            raise ValueError(f"{source}: {HEAD_TYPE_KEY}: expected {cls.head_type!r} ({name}), got "
+                             f"{head_type!r}")
+        fields = dataclasses.fields(cls)  # type: ignore[arg-type]
+        known = {f.name for f in fields}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"{source}: unknown {name} fields {unknown}; known fields are "
+                             f"{sorted(known)}")
+        missing = [f.name for f in fields if f.name not in d
+                   and f.default is dataclasses.MISSING
+                   and f.default_factory is dataclasses.MISSING]
+        if missing:
+            raise ValueError(f"{source}: missing required {name} fields {missing}")
+        return cls(**d)
+
+    @classmethod
+    def load(cls, path: str | Path) -> Self:
+        """A config from a JSON file (:meth:`from_dict`)."""
+        path = Path(path)
+        try:
+            d = json.loads(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: {cls.__name__} file not found") from None
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: not valid JSON ({e})") from None
+        return cls.from_dict(d, source=str(path))
 
 SCORE_HEADS = ("concat", "per_mode")
 
@@ -99,7 +167,7 @@ class TRNetConfig(HeadConfig):
             inference; in training the autograd graph keeps every chunk.
     """
 
-    head_type = "trnet"  # trnet_config.json's "head_type" (not a field: trnet.heads.base)
+    head_type = "trnet"  # trnet_config.json's "head_type" (a class attribute, not a field)
 
     feature_dim: int
     num_modes: int

@@ -34,11 +34,11 @@ import torch.nn.functional as Fn
 from einops import rearrange
 from torch import Tensor, nn
 
-from trnet.heads.base import Head, HeadConfig, loss_targets, zero_padding
-from trnet.model.attention import GatedCrossAttention, mlp
+from trnet.config import HeadConfig
 from trnet.frames import rotation, to_local
-from trnet.model.stage import _rank_within
-from trnet.model.trnet import scatter_targets
+from trnet.head import Head, loss_targets, scatter_targets, zero_padding
+from trnet.model.attention import GatedCrossAttention, mlp
+from trnet.model.masks import rank_within
 from trnet.point_types import NUM_POINT_TYPES
 from trnet.types import Proposals, Refined, SceneContext
 
@@ -105,7 +105,7 @@ class SmartRefineConfig(HeadConfig):
         min_scale: lower bound added to the Laplace scale.
     """
 
-    head_type = "smartrefine"  # trnet_config.json's "head_type" (not a field: trnet.heads.base)
+    head_type = "smartrefine"  # trnet_config.json's "head_type" (a class attribute, not a field)
 
     feature_dim: int
     num_modes: int
@@ -274,7 +274,7 @@ def context_edges(anchors: Tensor, radius: Tensor, b_idx: Tensor, o: Tensor, rot
     t, m, s, l, rel = (torch.cat(x) for x in zip(*outs))
     if max_points is not None and t.numel():
         group = (t * M + m) * S + s
-        keep = _rank_within(group, rel.detach().norm(dim=-1), T * M * S) < max_points
+        keep = rank_within(group, rel.detach().norm(dim=-1), T * M * S) < max_points
         t, m, s, l, rel = t[keep], m[keep], s[keep], l[keep], rel[keep]
     return ContextEdges(t, m, s, l, rel)
 
@@ -320,7 +320,7 @@ class SmartRefine(Head):
     ``forward(proposals, scene) -> SmartRefined`` (a :class:`~trnet.types.Refined` whose
     ``stages`` hold each iteration's output), ``loss(refined, future, future_mask)``,
     ``save_pretrained(dir, provenance=None)`` / ``from_pretrained(dir)`` (head type
-    ``"smartrefine"``, the one checkpoint format of :class:`~trnet.heads.base.Head`).
+    ``"smartrefine"``, the one checkpoint format of :class:`~trnet.head.Head`).
     """
 
     config_class = SmartRefineConfig

@@ -10,7 +10,7 @@ One source of truth: the weights file carries, in its (sorted) metadata, the for
 type, the config it was trained with, a content hash of its tensors (:mod:`trnet.io.tensorfile`)
 and, when given, the provenance of the proposals it was trained on. ``trnet_config.json`` is the
 readable copy of that config. :func:`read_head` checks the hash (a head must have one), the
-format and the head type; :func:`trnet.heads.base.load_pretrained` compares the two configs
+format and the head type; :func:`trnet.head.load_pretrained` compares the two configs
 field by field and refuses any difference with an error naming the fields, so a hand-edited
 JSON, or a new JSON beside old weights (an interrupted save), never loads. The weights are
 written first, then the JSON, each atomically (:mod:`trnet.io.atomic`): after a crash between
@@ -21,7 +21,7 @@ Heads saved in the earlier formats (no ``head_type``, no content hash, SmartRefi
 expected; the committed heads were converted once.
 
 This module knows no head class: it reads and writes config dicts and tensors;
-:mod:`trnet.heads.base` builds the module.
+:mod:`trnet.head` builds the module.
 """
 
 from __future__ import annotations
@@ -38,6 +38,7 @@ from safetensors import SafetensorError, safe_open
 from torch import nn
 
 from trnet._version import __version__
+from trnet.config import HEAD_TYPE_KEY
 from trnet.errors import CheckpointError
 from trnet.io import tensorfile
 from trnet.io.atomic import atomic_write, atomic_write_bytes, atomic_write_text
@@ -45,7 +46,6 @@ from trnet.io.atomic import atomic_write, atomic_write_bytes, atomic_write_text
 WEIGHTS_NAME = "trnet.safetensors"
 CONFIG_NAME = "trnet_config.json"
 FORMAT = "trnet-head-v2"
-HEAD_TYPE_KEY = "head_type"
 PROVENANCE_KEY = "provenance"
 # Formats this reader refuses, with what to do about them (no reader is kept for them).
 RETIRED_FORMATS = {
@@ -186,7 +186,7 @@ def read_head(directory: str | Path, map_location: str = "cpu") -> HeadFiles:
     :class:`~trnet.errors.CheckpointError` for a truncated file, a weights file without a content
     hash or with one that does not match, another format (a retired one is named), or a
     ``head_type`` missing or differing between the two files. The configs themselves are
-    compared by :func:`trnet.heads.base.load_pretrained`, which knows their fields.
+    compared by :func:`trnet.head.load_pretrained`, which knows their fields.
     """
     directory = Path(directory)
     if not directory.is_dir():

@@ -21,7 +21,6 @@ from trnet.model.attention import (
     TubeQuerySceneAttention,
     mlp,
 )
-from trnet.model.masks import rank_within as _rank_within  # noqa: F401 - SmartRefine imports it
 from trnet.types import SceneContext
 
 

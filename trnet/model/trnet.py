@@ -26,8 +26,8 @@ import torch.nn.functional as Fn
 from torch import Tensor, nn
 
 from trnet.config import TRNetConfig
-from trnet.heads.base import Head, loss_targets, zero_padding
 from trnet.frames import rotation, to_local, to_scene
+from trnet.head import Head, loss_targets, scatter_targets, zero_padding
 from trnet.model.stage import RefinementStage, SlotSizes, target_bytes
 from trnet.types import Proposals, Refined, SceneContext
 
@@ -38,7 +38,7 @@ class TRNet(Head):
     ``num_stages`` :class:`RefinementStage` s run in turn (``self.stages``); stage ``k`` takes
     stage ``k-1``'s refined trajectories and scores, detached, with the first stage's features.
     Head type ``"trnet"``: ``save_pretrained`` / ``from_pretrained`` are
-    :class:`~trnet.heads.base.Head`'s (one checkpoint format for every head).
+    :class:`~trnet.head.Head`'s (one checkpoint format for every head).
     """
 
     config_class = TRNetConfig
@@ -163,23 +163,6 @@ class TRNet(Head):
                                    o[part], rot[part], scene, nb=nb.rows(j, j + sub)))
         loc, scale, logits = (torch.cat(x, 0) for x in zip(*parts))
         return loc, scale, logits
-
-
-def scatter_targets(traj: Tensor, scores: Tensor, b: Tensor, n: Tensor, o: Tensor, rot: Tensor,
-                    loc: Tensor, scale: Tensor, logits_t: Tensor
-                    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """The ``T`` targets' refined ``loc`` (their own frames), ``scale`` ``[T,M,F,2]`` and
-    ``logits_t`` ``[T,M]`` scattered back into ``[B,N,...]`` trajectories, scales, logits and
-    scores; every other agent keeps its proposal (scale 1, ``logits = log(scores)``)."""
-    out_traj = traj.clone()
-    out_traj[b, n] = to_scene(loc, o, rot)
-    out_scale = torch.ones_like(traj)
-    out_scale[b, n] = scale
-    logits = scores.clamp_min(1e-12).log()
-    logits[b, n] = logits_t
-    out_scores = scores.clone()
-    out_scores[b, n] = logits_t.softmax(-1)
-    return out_traj, out_scale, logits, out_scores
 
 
 def num_parameters(module: nn.Module, trainable_only: bool = False) -> int:

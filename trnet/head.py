@@ -1,32 +1,32 @@
-"""What every second-stage head shares: :class:`HeadConfig` (the config's JSON), :class:`Head`
-(one checkpoint format, whose config names its ``head_type``), and the input and loss plumbing
-(:func:`zero_padding`, :func:`check_sizes`, :func:`check_future`, :func:`loss_targets`).
+"""The head contract: what every second-stage head shares. :class:`Head` (one checkpoint
+format, whose config, a :class:`trnet.config.HeadConfig`, names its ``head_type``), and the
+input and loss plumbing (:func:`zero_padding`, :func:`check_sizes`, :func:`check_future`,
+:func:`loss_targets`, :func:`scatter_targets`).
 
 TRNet (:class:`trnet.model.trnet.TRNet`, config :class:`trnet.config.TRNetConfig`, head type
 ``"trnet"``) and SmartRefine (:class:`trnet.heads.smartrefine.SmartRefine`, ``"smartrefine"``)
-subclass these. A head class registers its head type when it is defined;
+subclass :class:`Head`. A head class registers its head type when it is defined;
 :func:`load_pretrained` (the one reader behind every ``from_pretrained`` and
-:func:`trnet.heads.load_head`) builds the class a folder's ``head_type`` names.
+:func:`trnet.heads.load_head`) builds the class a folder's ``head_type`` names. A head of your
+own subclasses :class:`Head` with a :class:`~trnet.config.HeadConfig` dataclass and is saved,
+loaded and trained like the bundled ones.
 
-This module imports neither :mod:`trnet.model` nor :mod:`trnet.heads.smartrefine`: both import
-it (and :mod:`trnet.config`, which :mod:`trnet.model` imports, subclasses :class:`HeadConfig`).
+This module imports no head: the heads import it.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, ClassVar, NamedTuple, TypeVar
 
 import torch
 from torch import Tensor, nn
 
+from trnet.config import HEAD_TYPE_KEY, HeadConfig
 from trnet.errors import CheckpointError
-from trnet.frames import rotation, to_local
+from trnet.frames import rotation, to_local, to_scene
 from trnet.io.checkpoint import (
     CONFIG_NAME,
-    HEAD_TYPE_KEY,
     WEIGHTS_NAME,
     HeadFiles,
     load_strict,
@@ -38,76 +38,14 @@ from trnet.types import Proposals, Refined
 if TYPE_CHECKING:
     from typing_extensions import Self
 
-__all__ = ["HEAD_TYPE_KEY", "Head", "HeadConfig", "LossTargets", "check_future", "check_sizes",
-           "head_class", "head_types", "load_pretrained", "loss_targets", "zero_padding"]
+__all__ = ["Head", "LossTargets", "check_future", "check_sizes",
+           "head_class", "head_types", "load_pretrained", "loss_targets", "scatter_targets",
+           "zero_padding"]
 
 H = TypeVar("H", bound="Head")
 
 # head_type -> head class, filled as the classes are defined (Head.__init_subclass__)
 _HEADS: dict[str, type[Head]] = {}
-
-
-# --------------------------------------------------------------------------------------------
-# Config JSON
-# --------------------------------------------------------------------------------------------
-class HeadConfig:
-    """Base of the head configs (dataclasses): their JSON form.
-
-    ``to_dict()`` is the dataclass's fields plus ``"head_type"`` (the subclass's
-    :attr:`head_type`); :meth:`from_dict` reverses it. A dict must give every required field
-    (those without a default); an optional field it leaves out takes today's default (there are
-    no per-field legacy defaults); an unknown field, or a ``head_type`` of another head, is
-    refused, naming it.
-    """
-
-    head_type: ClassVar[str]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {HEAD_TYPE_KEY: self.head_type,
-                **dataclasses.asdict(self)}  # type: ignore[call-overload]
-
-    def to_json(self) -> str:
-        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any], source: str = "config") -> Self:
-        """``d`` (``to_dict()``'s form; ``head_type`` may be left out) -> a config.
-
-        Raises ``ValueError`` naming the field: a ``head_type`` other than this class's, an
-        unknown field, a missing required one (and the dataclass's own checks)."""
-        name = cls.__name__
-        if not isinstance(d, dict):  # a file's content: ValueError, as for bad JSON
-            raise ValueError(  # noqa: TRY004
-                f"{source}: expected a JSON object ({name}), got {type(d).__name__}")
-        d = dict(d)
-        head_type = d.pop(HEAD_TYPE_KEY, cls.head_type)
-        if head_type != cls.head_type:
-            raise ValueError(f"{source}: {HEAD_TYPE_KEY}: expected {cls.head_type!r} ({name}), got "
-                             f"{head_type!r}")
-        fields = dataclasses.fields(cls)  # type: ignore[arg-type]
-        known = {f.name for f in fields}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"{source}: unknown {name} fields {unknown}; known fields are "
-                             f"{sorted(known)}")
-        missing = [f.name for f in fields if f.name not in d
-                   and f.default is dataclasses.MISSING
-                   and f.default_factory is dataclasses.MISSING]
-        if missing:
-            raise ValueError(f"{source}: missing required {name} fields {missing}")
-        return cls(**d)
-
-    @classmethod
-    def load(cls, path: str | Path) -> Self:
-        """A config from a JSON file (:meth:`from_dict`)."""
-        path = Path(path)
-        try:
-            d = json.loads(path.read_text())
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{path}: {cls.__name__} file not found") from None
-        except json.JSONDecodeError as e:
-            raise ValueError(f"{path}: not valid JSON ({e})") from None
-        return cls.from_dict(d, source=str(path))
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,3 +221,20 @@ def loss_targets(who: str, refined: Refined, future: Tensor, future_mask: Tensor
     mask = future_mask[b, n].to(refined.trajectories.dtype)  # [T,F]
     gt = to_local(torch.where(future_mask[b, n, :, None], future[b, n], 0.0), o, rot)
     return LossTargets(b, n, o, rot, mask, gt, mask.sum(-1).clamp_min(1))
+
+
+def scatter_targets(traj: Tensor, scores: Tensor, b: Tensor, n: Tensor, o: Tensor, rot: Tensor,
+                    loc: Tensor, scale: Tensor, logits_t: Tensor
+                    ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """The ``T`` targets' refined ``loc`` (their own frames), ``scale`` ``[T,M,F,2]`` and
+    ``logits_t`` ``[T,M]`` scattered back into ``[B,N,...]`` trajectories, scales, logits and
+    scores; every other agent keeps its proposal (scale 1, ``logits = log(scores)``)."""
+    out_traj = traj.clone()
+    out_traj[b, n] = to_scene(loc, o, rot)
+    out_scale = torch.ones_like(traj)
+    out_scale[b, n] = scale
+    logits = scores.clamp_min(1e-12).log()
+    logits[b, n] = logits_t
+    out_scores = scores.clone()
+    out_scores[b, n] = logits_t.softmax(-1)
+    return out_traj, out_scale, logits, out_scores
