@@ -194,7 +194,9 @@ def test_overfits_a_known_correction():
     with torch.no_grad():
         r = m(p, s)
         final = float(m.loss(r, future)["reg"])
-    flat = lambda x: x.reshape(-1, *x.shape[2:])
+    def flat(x):
+        return x.reshape(-1, *x.shape[2:])
+
     before = evaluate(flat(p.trajectories), flat(p.scores), flat(future))["minFDE"]
     after = evaluate(flat(r.trajectories), flat(r.scores), flat(future))["minFDE"]
     assert final < -1.0, (first, final)  # Laplace NLL well below its start (~4)

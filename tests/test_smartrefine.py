@@ -15,6 +15,7 @@ from test_model import synthetic_correction, transform
 import trnet.heads.smartrefine as sr
 from trnet import Proposals, Refined, SceneContext
 from trnet.evaluation.metrics import evaluate
+from trnet.frames import rotation, to_local
 from trnet.heads.smartrefine import (
     SmartRefine,
     SmartRefineConfig,
@@ -22,7 +23,6 @@ from trnet.heads.smartrefine import (
     anchor_frames,
     context_edges,
 )
-from trnet.frames import rotation, to_local
 
 
 def head(p, seed=0, fresh=False, **kw):
@@ -349,7 +349,9 @@ def test_overfits_a_known_correction(one_thread):
     with torch.no_grad():
         r = m(p, s)
         final = float(m.loss(r, future)["reg"])
-    flat = lambda x: x.reshape(-1, *x.shape[2:])
+    def flat(x):
+        return x.reshape(-1, *x.shape[2:])
+
     before = evaluate(flat(p.trajectories), flat(p.scores), flat(future))["minFDE"]
     after = evaluate(flat(r.trajectories), flat(r.scores), flat(future))["minFDE"]
     assert final < -1.0, (first, final)  # Laplace NLL well below its start
@@ -393,7 +395,8 @@ def test_config_json_round_trip_and_errors(tmp_path):
     assert SmartRefineConfig(64, 6, 30, seg_num=5).segment_ends() == [5, 11, 17, 23, 29]
     with pytest.raises(ValueError, match=r"unknown SmartRefineConfig fields \['tube_radius'\]"):
         SmartRefineConfig.from_dict({**cfg.to_dict(), "tube_radius": 3})
-    with pytest.raises(ValueError, match=r"missing required SmartRefineConfig fields \['horizon'\]"):
+    missing = r"missing required SmartRefineConfig fields \['horizon'\]"
+    with pytest.raises(ValueError, match=missing):
         SmartRefineConfig.from_dict({"feature_dim": 4, "num_modes": 2})
     path.write_text(json.dumps([1]))
     with pytest.raises(ValueError, match="expected a JSON object"):

@@ -27,8 +27,8 @@ name                          shape / dtype    meaning
 ============================  ===============  =================================================
 
 The strings (scene and agent ids, agent types, city, meta) are one JSON document, zlib-compressed
-and base64-encoded, in the file's metadata (``scenes_zlib``), beside ``format``, ``version``, ``attribution`` and the content hash of
-:mod:`trnet.tensorfile`, checked on load.
+and base64-encoded, in the file's metadata (``scenes_zlib``), beside ``format``, ``version``,
+``attribution`` and the content hash of :mod:`trnet.io.tensorfile`, checked on load.
 
 **Precision** (stated, tested): positions and map points are float32 offsets from a float64
 origin, so they come back within float32 rounding of the offset (about 1e-5 m at 100 m).

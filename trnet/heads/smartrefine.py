@@ -399,7 +399,8 @@ class SmartRefine(Head):
                 keep, active = self._stop_rule(active, sel, qualities[-1], logits, q, step.logits,
                                                threshold)
             y, logits = _merge(y, step.loc, sel, keep), _merge(logits, step.logits, sel, keep)
-            scale, state = _merge(scale, step.scale, sel, keep), _merge(state, step.state, sel, keep)
+            scale = _merge(scale, step.scale, sel, keep)
+            state = _merge(state, step.state, sel, keep)
             hidden = _merge(hidden, h_sel, sel, keep)
             used = used + keep.long()
             qualities.append(q)
@@ -429,9 +430,10 @@ class SmartRefine(Head):
 
         Per iteration ``k``: the best mode ``m*`` minimises the ADE over valid steps; ``reg`` is
         the Laplace NLL of ``m*`` (per coordinate, as SmartRefine's: averaged over x/y in the
-        target's frame, over valid steps, then over targets; TRNet sums x and y), ``cls`` the cross-entropy toward ``softmax(-ADE /
-        cls_temperature)``. ``quality`` is the L1 error of the quality score at each output's best
-        mode (the input and every iteration) against that output's normalised improvement,
+        target's frame, over valid steps, then over targets; TRNet sums x and y), ``cls`` the
+        cross-entropy toward ``softmax(-ADE / cls_temperature)``. ``quality`` is the L1 error of
+        the quality score at each output's best mode (the input and every iteration) against that
+        output's normalised improvement,
         ``clamp((e_max - e_k) / (e_max - e_min), 0, 1)`` with ``e_k`` the best mode's ADE and
         ``e_max, e_min`` over all outputs. ``total = mean reg + mean cls + quality_weight *
         mean quality``. Only targets with a valid future step count.

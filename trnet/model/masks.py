@@ -195,7 +195,8 @@ def _tube_mask_grouped(traj: Tensor, pts: Tensor, pmask: Tensor, radius: float,
         live = ar < length[sel, None]
         tj = traj_of_pair[sel]  # [Pc]
         flat_idx = idx.view(-1)
-        px, py = sx.index_select(0, flat_idx).view_as(idx), sy.index_select(0, flat_idx).view_as(idx)
+        px = sx.index_select(0, flat_idx).view_as(idx)
+        py = sy.index_select(0, flat_idx).view_as(idx)
         # distance to the nearest window centre, against the trajectory's widest window
         cxs, cys = cx[tj], cy[tj]  # [Pc,W]
         dmin = (px - cxs[:, :1]).square_().add_((py - cys[:, :1]).square_())
