@@ -4,10 +4,9 @@ import math
 
 import pytest
 import torch
-from helpers import perturb, random_inputs, rigid
+from helpers import overfit, perturb, random_inputs, rigid
 
 from trnet import Proposals, SceneContext, TRNet, TRNetConfig
-from trnet.evaluation.metrics import evaluate
 
 
 def make_model(p, seed=0, fresh=False, **kw):
@@ -178,27 +177,20 @@ def synthetic_correction(S=32, N=3, M=6, F=12, seed=0):
     return Proposals(traj, scores, feats, origins, headings), scene, future
 
 
-def test_overfits_a_known_correction():
-    p, s, future = synthetic_correction()
-    torch.manual_seed(0)
-    m = TRNet(TRNetConfig(8, 6, 12, d_model=32, num_heads=4, dropout=0.0, tube_radius=5.0))
-    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
-    first = None
-    for _ in range(100):
-        loss = m.loss(m(p, s), future)["total"]
-        first = first if first is not None else float(loss.detach())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    m.eval()
-    with torch.no_grad():
-        r = m(p, s)
-        final = float(m.loss(r, future)["reg"])
-    def flat(x):
-        return x.reshape(-1, *x.shape[2:])
+@pytest.mark.parametrize("kind", ["trnet", "smartrefine"])
+def test_overfits_a_known_correction(kind):
+    """Both heads learn a known correction of the proposals on one fixed batch."""
+    from trnet.heads.smartrefine import SmartRefine, SmartRefineConfig
 
-    before = evaluate(flat(p.trajectories), flat(p.scores), flat(future))["minFDE"]
-    after = evaluate(flat(r.trajectories), flat(r.scores), flat(future))["minFDE"]
+    torch.manual_seed(0)
+    if kind == "trnet":
+        p, s, future = synthetic_correction()
+        m = TRNet(TRNetConfig(8, 6, 12, d_model=32, num_heads=4, dropout=0.0, tube_radius=5.0))
+    else:
+        p, s, future = synthetic_correction(S=16)
+        m = SmartRefine(SmartRefineConfig(8, 6, 12, d_model=32, num_heads=4, dropout=0.0,
+                                          refine_num=2))
+    first, final, before, after = overfit(m, p, s, future)
     assert final < -1.0, (first, final)  # Laplace NLL well below its start (~4)
     assert after < 0.5 * before, (before, after)
 

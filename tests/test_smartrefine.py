@@ -10,11 +10,10 @@ import math
 import pytest
 import torch
 from helpers import perturb, random_inputs, rigid
-from test_model import synthetic_correction, transform
+from test_model import transform
 
 import trnet.heads.smartrefine as sr
 from trnet import Proposals, Refined, SceneContext
-from trnet.evaluation.metrics import evaluate
 from trnet.frames import rotation, to_local
 from trnet.heads.smartrefine import (
     SmartRefine,
@@ -330,32 +329,6 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(before)
-
-
-def test_overfits_a_known_correction(one_thread):
-    p, s, future = synthetic_correction(S=16)
-    torch.manual_seed(0)
-    m = SmartRefine(SmartRefineConfig(8, 6, 12, d_model=32, num_heads=4, dropout=0.0,
-                                      refine_num=2))
-    opt = torch.optim.AdamW(m.parameters(), lr=3e-3)
-    first = None
-    for _ in range(100):
-        loss = m.loss(m(p, s), future)["total"]
-        first = first if first is not None else float(loss.detach())
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    m.eval()
-    with torch.no_grad():
-        r = m(p, s)
-        final = float(m.loss(r, future)["reg"])
-    def flat(x):
-        return x.reshape(-1, *x.shape[2:])
-
-    before = evaluate(flat(p.trajectories), flat(p.scores), flat(future))["minFDE"]
-    after = evaluate(flat(r.trajectories), flat(r.scores), flat(future))["minFDE"]
-    assert final < -1.0, (first, final)  # Laplace NLL well below its start
-    assert after < 0.5 * before, (before, after)
 
 
 def test_adaptive_stop_keeps_each_targets_last_good_iteration():
