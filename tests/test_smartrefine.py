@@ -322,15 +322,6 @@ def test_loss_has_a_term_per_iteration_and_a_quality_target():
         m.loss(r, future[:, :, :3])
 
 
-@pytest.fixture
-def one_thread():
-    """Small ops on busy cores: a second intra-op thread only adds contention."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
-
-
 def test_adaptive_stop_keeps_each_targets_last_good_iteration():
     p, s = random_inputs(B=2, N=4, seed=10)
     m = head(p, refine_num=4, stop_threshold=1.0).eval()  # only "getting worse" stops
