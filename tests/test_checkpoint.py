@@ -180,7 +180,7 @@ def test_mismatched_weights_list_the_keys(tmp_path):
 
 
 def test_edited_config_is_refused_naming_the_fields(tmp_path):
-    """Issue 13 §3: tube_radius 20 -> 2, group_distance -> 100, predict_residual -> false in the
+    """Tube_radius 20 -> 2, group_distance -> 100, predict_residual -> false in the
     JSON loaded silently and moved outputs by metres."""
     head(tube_radius=20.0, identity_init=False).save_pretrained(tmp_path)
     cfg = json.loads((tmp_path / CONFIG_NAME).read_text())

@@ -2,7 +2,7 @@
 in eager mode, compute exactly what the edge lists did (``tests/oracles.py``), with the same
 gradients, also for tubes and groups far beyond the exported graph's caps; with fixed caps (the
 exported graph) they equal eager mode when no cap is exceeded and keep the nearest members when
-one is; chunking the targets (issue 13 §6) changes nothing."""
+one is; chunking the targets changes nothing."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 15 §2: the exported program and the ONNX file reproduce the eager head (synthetic scenes
+"""The exported program and the ONNX file reproduce the eager head (synthetic scenes
 of several sizes, and real AV1 / nuScenes batches when ../shared/data is there)."""
 
 from __future__ import annotations

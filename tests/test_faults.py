@@ -1,4 +1,4 @@
-"""The fault suite of issue 13: kills at every write step, a fuzz of every reader, and the exact
+"""The fault suite: kills at every write step, a fuzz of every reader, and the exact
 cases the issue lists. ``python tests/fault_counts.py`` prints the counts for
 docs/reliability.md."""
 

@@ -1,4 +1,4 @@
-"""Issue 11 §1: HiVT-64 training split over torchrun processes computes the one-process step
+"""HiVT-64 training split over torchrun processes computes the one-process step
 (the whole batch's loss means rebuilt by trnet.training.loop.global_mean)."""
 
 from __future__ import annotations

@@ -68,7 +68,7 @@ def test_weights_trained_with_a_map_need_it(tmp_path, capsys):
 
 
 def test_every_cli_option_has_help_text():
-    """Issue 14 §4: `trnet CMD --help` explains every option of every command."""
+    """`trnet CMD --help` explains every option of every command."""
     import argparse
 
     from trnet.cli import build_parser

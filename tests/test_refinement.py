@@ -1,4 +1,4 @@
-"""Issue 12: a fresh head is the identity, per-mode scores permute with the modes, and the
+"""A fresh head is the identity, per-mode scores permute with the modes, and the
 cascade refines its own output stage by stage."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""fit resumes only the same run: same TrainConfig, same data fingerprint (issue 13 §2)."""
+"""fit resumes only the same run: same TrainConfig, same data fingerprint."""
 
 import pytest
 import torch

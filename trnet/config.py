@@ -132,7 +132,7 @@ class TRNetConfig(HeadConfig):
             the tube, as the paper does; a cap bounds the cost on dense HD maps with many targets.
         min_scale: lower bound added to the Laplace scale.
 
-    Never worse, order-free, cascaded (issue 12):
+    Never worse, order-free, cascaded:
         identity_init: a fresh head returns exactly its input: the last regression layer starts
             at zero (with ``predict_residual``), and the refined logits are
             ``log(input scores) + a correction`` whose last layer starts at zero. Default True.
@@ -147,7 +147,7 @@ class TRNetConfig(HeadConfig):
         tube_radius: one value, or one per stage (so later stages can narrow the tube).
         stage_loss_weights: the weight of each stage's loss term (default 1 each).
 
-    Deployment and memory (issues 15 and 13):
+    Deployment and memory:
         The caps of the exported graph only (``trnet export``,
         :class:`trnet.deploy.export.DeployableHead`), where no shape may depend on the data. In
         eager training and evaluation the slot counts come from the batch, so nothing is

@@ -1,5 +1,5 @@
 """``trnet bench --hivt-train``: HiVT-64 training steps in one process against the same steps
-split over ``torchrun`` processes (issue 11 §1), measured in one run: the one process is the
+split over ``torchrun`` processes, measured in one run: the one process is the
 baseline of the ratio.
 
 Both sides train the same model (seed 0) on the same batches of 32 scenes with the same loss:

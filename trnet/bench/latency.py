@@ -1,5 +1,5 @@
 """``trnet bench --latency``: p50/p99 latency of one head at batch 1, one CPU thread, in every
-way it can run (issue 15 §3).
+way it can run.
 
 Scenes are synthetic but shaped like real ones (:func:`road_scene`): map points along a grid of
 roads, agents on the roads heading along them, modes that fan out. Sizes: AV1 (40 agents, 3,000
