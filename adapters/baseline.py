@@ -26,9 +26,9 @@ from torch import Tensor, nn
 from trnet.adapter import FirstStage
 from trnet.data.batch import collate
 from trnet.data.scene import Batch
+from trnet.frames import rotation, to_local, to_scene
 from trnet.io.checkpoint import atomic_write_text, load_strict, load_tensors, save_tensors
 from trnet.model.attention import GatedCrossAttention, mlp
-from trnet.model.frames import rotation, to_local, to_scene
 from trnet.point_types import NUM_POINT_TYPES
 from trnet.types import Proposals, SceneContext
 
@@ -72,7 +72,7 @@ class BaselinePredictor(nn.Module):
     def forward(self, batch: Batch) -> dict[str, Tensor]:
         cfg = self.config
         B, N, P, _ = batch.history.shape
-        if P != cfg.past:
+        if cfg.past != P:
             raise ValueError(f"Batch.history: expected {cfg.past} past steps (BaselineConfig.past),"
                              f" got {P}")
         am = batch.agent_mask
@@ -106,7 +106,10 @@ class BaselinePredictor(nn.Module):
         logits = self.score_head(feats).squeeze(-1)
 
         M, F, d = cfg.num_modes, cfg.horizon, cfg.d_model
-        full = lambda *shape: a.new_zeros(B, N, *shape)
+
+        def full(*shape: int) -> Tensor:
+            return a.new_zeros(B, N, *shape)
+
         res = {"loc": full(M, F, 2), "scale": full(M, F, 2).fill_(1.0), "logits": full(M),
                "features": full(M, d)}
         res["loc"][b_idx, n_idx] = loc
@@ -143,7 +146,7 @@ class BaselinePredictor(nn.Module):
         steps = mask.sum(-1).clamp_min(1)
         ade = ((loc - gt[:, None]).norm(dim=-1) * mask[:, None]).sum(-1) / steps[:, None]
         best = ade.argmin(-1)
-        ar = torch.arange(b.numel())
+        ar = torch.arange(b.numel(), device=b.device)
         nll = (torch.log(2 * scale[ar, best]) + (gt - loc[ar, best]).abs() / scale[ar, best])
         reg = ((nll.sum(-1) * mask).sum(-1) / steps).mean()
         return reg + Fn.cross_entropy(out["logits"][b, n], best)

@@ -1,7 +1,8 @@
 """A constant-velocity first stage: the trivial floor every learned first stage must beat.
 
 No learning. Each agent's velocity is its mean displacement over the last ``window_s`` seconds
-of observed steps; its modes roll that velocity forward under a few speed factors and constant turn rates:
+of observed steps; its modes roll that velocity forward under a few speed factors and constant
+turn rates:
 
     mode m:  speed  v * speed_factors[m],  heading  psi + yaw_rates[m] * t
 
@@ -75,7 +76,7 @@ class ConstantVelocity(nn.Module):
         c = self.config
         hist, hm = batch.history, batch.history_mask  # [B,N,P,2], [B,N,P]
         P = hist.shape[2]
-        if P != c.past:
+        if c.past != P:
             raise ValueError(f"Batch.history: expected {c.past} past steps "
                              f"(ConstantVelocityConfig.past), got {P}")
         step = hist[:, :, 1:] - hist[:, :, :-1]  # [B,N,P-1,2]

@@ -435,10 +435,12 @@ class SceneContext:
         return _map_tensors(self, lambda t: t.to(device))
 
     @classmethod
-    def empty(cls, batch_size: int, device: torch.device | str = "cpu") -> SceneContext:
-        """A batch of scenes with no map at all (zero points)."""
+    def empty(cls, batch_size: int, device: torch.device | str = "cpu",
+              dtype: torch.dtype | None = None) -> SceneContext:
+        """A batch of scenes with no map at all (zero points); ``dtype``: of ``points`` (default
+        PyTorch's default dtype; pass the proposals')."""
         return cls(
-            points=torch.zeros(batch_size, 0, 2, device=device),
+            points=torch.zeros(batch_size, 0, 2, device=device, dtype=dtype),
             point_types=torch.zeros(batch_size, 0, dtype=torch.long, device=device),
             point_mask=torch.zeros(batch_size, 0, dtype=torch.bool, device=device),
         )

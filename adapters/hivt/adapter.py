@@ -168,13 +168,15 @@ class HiVTAdapter:
         """``[B]`` each scene's ``theta`` (0 when absent)."""
         _, _, B, _ = padded_layout(inp)
         theta = get_field(inp, "theta")
-        theta = torch.zeros(B) if theta is None else torch.as_tensor(theta).float().view(-1)
+        device = inp["x"].device
+        theta = (torch.zeros(B, device=device) if theta is None
+                 else torch.as_tensor(theta, device=device).float().view(-1))
         if theta.numel() == 1 and B > 1:
             theta = theta.expand(B)
         if theta.numel() != B:
             raise ValueError(f"HiVT input 'theta': expected one angle per scene ({B}), got "
                              f"{theta.numel()}")
-        return theta.to(inp["x"].device)
+        return theta
 
     @staticmethod
     def _scene_offset(inp: Mapping[str, Any]) -> Tensor:
@@ -243,7 +245,7 @@ class HiVTAdapter:
         now = inp["positions"][:, T - 1]
         pts, types, scene_of = _lane_points(inp, bidx, now)
         if pts.shape[0] == 0:
-            return SceneContext.empty(B, device=now.device)
+            return SceneContext.empty(B, device=now.device, dtype=now.dtype)
         scene_rot = rotation_matrices(self._scene_theta(inp))[scene_of]
         pts = torch.einsum("lc,ldc->ld", pts, scene_rot) + self._scene_offset(inp)[scene_of]
         return SceneContext.from_list([pts[scene_of == b] for b in range(B)],

@@ -169,10 +169,11 @@ def _frame_change(origin: np.ndarray, theta: float,  # type: ignore[no-untyped-d
     """``xy [...,2]`` (source frame) -> ``(xy - origin) @ R(theta)`` as a float32 tensor."""
     if official_rounding:
         o32 = torch.from_numpy(np.asarray(origin, np.float32))
-        t32 = torch.tensor(theta, dtype=torch.float32)
+        t32 = torch.tensor(theta, dtype=torch.float32, device="cpu")
         c32, s32 = t32.cos(), t32.sin()
         r32 = torch.stack((torch.stack((c32, -s32)), torch.stack((s32, c32))))
-        return lambda xy: torch.matmul(torch.as_tensor(np.asarray(xy, np.float32)) - o32, r32)
+        return lambda xy: torch.matmul(torch.as_tensor(np.asarray(xy, np.float32), device="cpu")
+                                       - o32, r32)
     c, s = np.cos(theta), np.sin(theta)
     rot = np.array([[c, -s], [s, c]])
     return lambda xy: torch.from_numpy((np.asarray(xy, np.float64) - origin) @ rot).float()
@@ -258,7 +259,8 @@ def build_scene(scene: Any, historical_steps: int = 20, future_steps: int = 30,
     now = ~fields["padding_mask"][:, T - 1]
     polys = [to_local(p) for p in scene.map_polylines]
     starts, vecs, kinds = lane_segments(polys, scene.map_types, lane_types, report)
-    lanes = lane_fields(torch.as_tensor(starts).float(), torch.as_tensor(vecs).float(),
+    lanes = lane_fields(torch.as_tensor(starts, device="cpu").float(),
+                        torch.as_tensor(vecs, device="cpu").float(),
                         torch.from_numpy(kinds), fields["positions"][:, T - 1], now,
                         local_radius, report)
     remap = {int(a): i for i, a in enumerate(keep)}
@@ -272,12 +274,12 @@ def build_scene(scene: Any, historical_steps: int = 20, future_steps: int = 30,
         "agent_index": remap.get(targets[0], -1),
         "av_index": remap.get(av, -1),
         "city": scene.city,
-        "origin": torch.tensor(origin, dtype=torch.float32).view(1, 2),
-        "theta": torch.tensor(theta, dtype=torch.float32),
+        "origin": torch.tensor(origin, dtype=torch.float32, device="cpu").view(1, 2),
+        "theta": torch.tensor(theta, dtype=torch.float32, device="cpu"),
         "scene_agent_index": torch.from_numpy(keep.astype(np.int64)),
         "target_nodes": torch.tensor(sorted(remap[t] for t in set(targets) if t in remap),
-                                     dtype=torch.long),
-        "slot": torch.arange(N),
+                                     dtype=torch.long, device="cpu"),
+        "slot": torch.arange(N, device="cpu"),
         "report": dict(report),
     }
 
@@ -301,6 +303,7 @@ def collate_inputs(scenes: Sequence[dict[str, Any]]) -> dict[str, Any]:
     if not scenes:
         raise ValueError("collate_inputs(scenes): expected at least one scene, got none")
     out: dict[str, Any] = {}
+    dev = scenes[0]["x"].device  # every index tensor made here goes where the scenes' fields are
     n_nodes = [int(s["num_nodes"]) for s in scenes]
     n_lanes = [int(s["lane_vectors"].shape[0]) for s in scenes]
     node_off = [0, *np.cumsum(n_nodes).tolist()]
@@ -310,22 +313,24 @@ def collate_inputs(scenes: Sequence[dict[str, Any]]) -> dict[str, Any]:
             out[key] = torch.cat([s[key] for s in scenes])
     out["edge_index"] = torch.cat([s["edge_index"] + node_off[b] for b, s in enumerate(scenes)], 1)
     out["lane_actor_index"] = torch.cat(
-        [s["lane_actor_index"] + torch.tensor([[lane_off[b]], [node_off[b]]])
+        [s["lane_actor_index"] + torch.tensor([[lane_off[b]], [node_off[b]]], device=dev)
          for b, s in enumerate(scenes)], 1)
     out["lane_actor_vectors"] = torch.cat([s["lane_actor_vectors"] for s in scenes])
     for key in PER_SCENE_INDEX_KEYS:
         out[key] = torch.tensor([int(s[key]) + node_off[b] if int(s[key]) >= 0 else -1
-                                 for b, s in enumerate(scenes)], dtype=torch.long)
+                                 for b, s in enumerate(scenes)], dtype=torch.long, device=dev)
     out["target_nodes"] = torch.cat([s["target_nodes"] + node_off[b]
                                      for b, s in enumerate(scenes)])
     out["num_nodes"] = node_off[-1]
     out["origin"] = torch.cat([s["origin"].view(1, 2) for s in scenes])
-    out["theta"] = torch.stack([torch.as_tensor(s["theta"]).float().view(()) for s in scenes])
+    out["theta"] = torch.stack([torch.as_tensor(s["theta"], device=dev).float().view(())
+                                for s in scenes])
     out["seq_id"] = [s["seq_id"] for s in scenes]
     out["city"] = [s["city"] for s in scenes]
-    out["batch"] = torch.repeat_interleave(torch.arange(len(scenes)), torch.tensor(n_nodes))
-    out["lane_batch"] = torch.repeat_interleave(torch.arange(len(scenes)), torch.tensor(n_lanes))
-    out["ptr"] = torch.tensor(node_off)
+    scene_index = torch.arange(len(scenes), device=dev)
+    out["batch"] = torch.repeat_interleave(scene_index, torch.tensor(n_nodes, device=dev))
+    out["lane_batch"] = torch.repeat_interleave(scene_index, torch.tensor(n_lanes, device=dev))
+    out["ptr"] = torch.tensor(node_off, device=dev)
     out["num_graphs"] = len(scenes)
     total: Counter = Counter()
     for s in scenes:
@@ -393,16 +398,17 @@ def build_from_batch(batch: Any, historical_steps: int = 20, future_steps: int =
                 starts = to_local(starts).numpy()
                 vecs = to_local(vecs + origin).numpy()
         now = ~fields["padding_mask"][:, T - 1]
-        lanes = lane_fields(torch.as_tensor(starts).float(), torch.as_tensor(vecs).float(),
-                            torch.as_tensor(kinds), fields["positions"][:, T - 1], now,
-                            local_radius, report)
+        lanes = lane_fields(torch.as_tensor(starts, device="cpu").float(),
+                            torch.as_tensor(vecs, device="cpu").float(),
+                            torch.as_tensor(kinds, device="cpu"), fields["positions"][:, T - 1],
+                            now, local_radius, report)
         n = int(slots.numel())
         per_scene.append({
             **fields, "edge_index": full_edge_index(n), "num_nodes": n, **lanes,
             "seq_id": batch.scene_ids[b], "agent_index": int(targets[0]) if len(targets) else -1,
             "av_index": -1, "city": getattr(windows[b], "city", None) if windows else None,
-            "origin": torch.tensor(origin, dtype=torch.float32).view(1, 2),
-            "theta": torch.tensor(theta, dtype=torch.float32),
+            "origin": torch.tensor(origin, dtype=torch.float32, device="cpu").view(1, 2),
+            "theta": torch.tensor(theta, dtype=torch.float32, device="cpu"),
             "scene_agent_index": slots, "slot": slots, "target_nodes": targets,
         })
     out = collate_inputs(per_scene)
@@ -429,7 +435,7 @@ def _centre(track: np.ndarray, valid: np.ndarray, T: int, heading: float) -> tup
 def _fit_steps(x: Tensor, mask: Tensor, steps: int, front: bool) -> tuple[Tensor, Tensor]:
     """Cut or zero-pad the step axis (dim 2) of ``[B,N,S,2]`` / ``[B,N,S]`` to ``steps``."""
     S = x.shape[2]
-    if S >= steps:
+    if steps <= S:
         sl = slice(S - steps, S) if front else slice(0, steps)
         return x[:, :, sl], mask[:, :, sl]
     pad_x = x.new_zeros(*x.shape[:2], steps - S, x.shape[3])

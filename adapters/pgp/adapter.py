@@ -230,14 +230,15 @@ class PGPAdapter:
         if isinstance(batch, Batch) and batch.windows is not None:
             B, N = batch.batch_size, batch.num_agents
             F = self.input_config.future_steps
-            fut = torch.zeros(B, N, F, 2)
-            mask = torch.zeros(B, N, F, dtype=torch.bool)
+            device = batch.agent_mask.device
+            fut = torch.zeros(B, N, F, 2, device=device)
+            mask = torch.zeros(B, N, F, dtype=torch.bool, device=device)
             for s, w in enumerate(batch.windows):
                 p, v = future_at_pgp_rate(w, self.input_config)
                 fut[s, :w.num_agents] = torch.from_numpy(p)
                 mask[s, :w.num_agents] = torch.from_numpy(v)
             keep = torch.tensor([[t in self.agent_types for t in self._types(batch, s)]
-                                 for s in range(B)])
+                                 for s in range(B)], dtype=torch.bool, device=device)
             return fut, mask & (batch.agent_mask & keep)[:, :, None]
         pb = self.prepare(batch)
         return pb.future, pb.future_mask
@@ -371,7 +372,8 @@ class PGPAdapter:
         all_scores[b, n] = scores
         features[b, n] = feats_rows
         return Proposals(trajectories=trajectories, scores=all_scores, features=features,
-                         origins=pb.origins.to(device, dtype), headings=pb.headings.to(device, dtype),
+                         origins=pb.origins.to(device, dtype),
+                         headings=pb.headings.to(device, dtype),
                          agent_mask=pb.agent_mask.to(device),
                          target_mask=pb.target_mask.to(device),
                          first_stage_loss=run.loss["total"] if run.loss is not None else None)
@@ -380,8 +382,10 @@ class PGPAdapter:
 def _combine_losses(parts: list[dict]) -> dict:
     """Chunk losses -> their mean over all used rows (each chunk weighted by its rows)."""
     used = sum(int(p["rows_used"]) for p in parts)
-    out: dict = {"rows_used": torch.tensor(used),
-                 "rows_incomplete": torch.tensor(sum(int(p["rows_incomplete"]) for p in parts))}
+    device = parts[0]["rows_used"].device
+    out: dict = {"rows_used": torch.tensor(used, device=device),
+                 "rows_incomplete": torch.tensor(sum(int(p["rows_incomplete"]) for p in parts),
+                                                 device=device)}
     for key in ("total", "min_ade_k", "pi_bc"):
         if used == 0:
             out[key] = sum(p[key] for p in parts)          # zeros that keep the graph

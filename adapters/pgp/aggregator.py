@@ -24,7 +24,8 @@ from .posenc import SinusoidalEncoding1D
 
 
 def _categorical(probs: Tensor, generator: torch.Generator | None) -> Tensor:
-    """One draw per row of ``probs`` ``[R,K]`` -> ``[R]`` (what ``Categorical(probs).sample()`` does)."""
+    """One draw per row of ``probs`` ``[R,K]`` -> ``[R]`` (what ``Categorical(probs).sample()``
+    does)."""
     p = probs / probs.sum(-1, keepdim=True)
     return torch.multinomial(p, 1, True, generator=generator).squeeze(1)
 

@@ -129,9 +129,12 @@ def build_pgp_batch(batch: Batch | Sequence[Scene], config: PGPInputConfig | Non
     B, N = b.batch_size, b.num_agents
     F = config.future_steps
     samples, rows = [], []
-    agent_mask = torch.zeros(B, N, dtype=torch.bool)
-    future = torch.zeros(B, N, F, 2)
-    future_mask = torch.zeros(B, N, F, dtype=torch.bool)
+    # the [B,N] bookkeeping lives where the batch does (PGP's inputs are built on the CPU and
+    # moved to the model chunk by chunk)
+    device = b.agent_mask.device
+    agent_mask = torch.zeros(B, N, dtype=torch.bool, device=device)
+    future = torch.zeros(B, N, F, 2, dtype=dtype, device=device)
+    future_mask = torch.zeros(B, N, F, dtype=torch.bool, device=device)
     stats: Counter = Counter()
     for s, window in enumerate(b.windows):
         prepared = prepare_scene(window, config)
@@ -162,15 +165,16 @@ def build_pgp_batch(batch: Batch | Sequence[Scene], config: PGPInputConfig | Non
                              max_vehicles=max_vehicles, max_pedestrians=max_pedestrians,
                              max_poses=config.polyline_length,
                              agent_node_dist=config.agent_node_dist, dtype=dtype)
-    row_t = torch.as_tensor(rows, dtype=torch.long)
+    row_t = torch.as_tensor(rows, dtype=torch.long, device=device)
     stats["rows"] = len(samples)
     return PGPBatch(
         inputs=inputs, ground_truth=gt, rows=row_t,
-        row_origins=torch.as_tensor(np.stack([smp.origin for smp in samples]), dtype=dtype),
-        row_yaws=torch.as_tensor([smp.yaw for smp in samples], dtype=dtype),
+        row_origins=torch.as_tensor(np.stack([smp.origin for smp in samples]), dtype=dtype,
+                                    device=device),
+        row_yaws=torch.as_tensor([smp.yaw for smp in samples], dtype=dtype, device=device),
         origins=b.origins.to(dtype), headings=b.headings.to(dtype),
         agent_mask=agent_mask, target_mask=b.target_mask & agent_mask, scene=b.scene,
-        future=future.to(dtype), future_mask=future_mask & agent_mask[:, :, None],
+        future=future, future_mask=future_mask & agent_mask[:, :, None],
         offsets=b.offsets, scene_ids=list(b.scene_ids), stats=dict(stats))
 
 

@@ -47,7 +47,8 @@ def read_official_state_dict(path: str | Path,
                               reason="unreadable") from None
     if isinstance(ckpt, dict) and "model_state_dict" in ckpt:
         state = ckpt["model_state_dict"]
-    elif isinstance(ckpt, dict) and ckpt and all(isinstance(v, torch.Tensor) for v in ckpt.values()):
+    elif (isinstance(ckpt, dict) and ckpt
+          and all(isinstance(v, torch.Tensor) for v in ckpt.values())):
         state = ckpt
     else:
         keys = sorted(map(str, ckpt))[:8] if isinstance(ckpt, dict) else type(ckpt).__name__

@@ -115,7 +115,8 @@ class PGPConfig:
                   "decoder": DecoderConfig, "clustering": ClusteringConfig}
         unknown = set(d) - set(groups)
         if unknown:
-            raise ValueError(f"PGPConfig: expected keys {sorted(groups)}, got extra {sorted(unknown)}")
+            raise ValueError(f"PGPConfig: expected keys {sorted(groups)}, got extra "
+                             f"{sorted(unknown)}")
         kwargs = {}
         for name, kind in groups.items():
             sub = dict(d.get(name, {}))

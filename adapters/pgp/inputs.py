@@ -467,7 +467,7 @@ def collate_pgp(samples: list[PGPSample], *, max_nodes: int | None = None,
         seq[b] = np.where(np.arange(H) >= s.goal_from, s.node_seq + N, s.node_seq)
 
     def f(x: np.ndarray) -> Tensor:
-        return torch.as_tensor(x, dtype=dtype)
+        return torch.as_tensor(x, dtype=dtype, device="cpu")
 
     inputs = {
         "target_agent_representation": f(target),
@@ -475,12 +475,13 @@ def collate_pgp(samples: list[PGPSample], *, max_nodes: int | None = None,
                                              "pedestrians": f(ped),
                                              "pedestrian_masks": f(ped_m)},
         "map_representation": {"lane_node_feats": f(node_feats), "lane_node_masks": f(node_masks),
-                               "s_next": f(s_next), "edge_type": torch.as_tensor(etype)},
+                               "s_next": f(s_next),
+                               "edge_type": torch.as_tensor(etype, device="cpu")},
         "agent_node_masks": {"vehicles": f(an_v), "pedestrians": f(an_p)},
         "init_node": f(init),
         "node_seq_gt": f(seq),
     }
-    ground_truth = {"traj": f(traj), "traj_valid": torch.as_tensor(traj_valid),
+    ground_truth = {"traj": f(traj), "traj_valid": torch.as_tensor(traj_valid, device="cpu"),
                     "evf_gt": f(evf)}
     return inputs, ground_truth
 
@@ -538,14 +539,15 @@ def synthetic_inputs(batch: int = 2, nodes: int = 12, edges: int = 3, vehicles: 
     target = rng.normal(0, 3, (B, 5, 5))
 
     def f(x: np.ndarray) -> Tensor:
-        return torch.as_tensor(x, dtype=dtype)
+        return torch.as_tensor(x, dtype=dtype, device="cpu")
 
     return {
         "target_agent_representation": f(target),
         "surrounding_agent_representation": {"vehicles": f(veh), "vehicle_masks": f(veh_m),
                                              "pedestrians": f(ped), "pedestrian_masks": f(ped_m)},
         "map_representation": {"lane_node_feats": f(feats), "lane_node_masks": f(masks),
-                               "s_next": f(s_next), "edge_type": torch.as_tensor(etype)},
+                               "s_next": f(s_next),
+                               "edge_type": torch.as_tensor(etype, device="cpu")},
         "agent_node_masks": {"vehicles": f(rng.integers(0, 2, (B, N, V))),
                              "pedestrians": f(rng.integers(0, 2, (B, N, Q)))},
         "init_node": f(init),

@@ -133,4 +133,5 @@ def pgp_loss(outputs: dict, ground_truth: dict, rows: Tensor | None = None,
         bc = pi_bc(pi[use], evf[use]).mean()
     total = cfg.min_ade_weight * ade + cfg.pi_bc_weight * bc
     return {"total": total, "min_ade_k": ade, "pi_bc": bc,
-            "rows_used": torch.tensor(n), "rows_incomplete": torch.tensor(considered - n)}
+            "rows_used": torch.tensor(n, device=traj.device),
+            "rows_incomplete": torch.tensor(considered - n, device=traj.device)}

@@ -56,7 +56,7 @@ def headings_from_positions(positions: np.ndarray, valid: np.ndarray, current_in
     if A == 0:
         return np.zeros((0, T), np.float32), np.zeros(0, bool)
     chunk = max(1, 2_000_000 // max(T * T, 1))  # bound the [A,T,T] work arrays
-    if A > chunk:
+    if chunk < A:
         parts = [headings_from_positions(positions[i:i + chunk], valid[i:i + chunk],
                                          current_index, min_dist) for i in range(0, A, chunk)]
         return (np.concatenate([h for h, _ in parts]), np.concatenate([u for _, u in parts]))

@@ -201,44 +201,59 @@ def graph_inputs(p: Proposals, scene: SceneContext | None = None, targets: str =
     return (*head, *target_indices(p.target_mask, p.agent_mask), *tail)
 
 
-def _random_batch(B: int, N: int, L: int, M: int, F: int, D: int, num_types: int, seed: int
-                  ) -> tuple[Proposals, SceneContext]:
+def _random_batch(B: int, N: int, L: int, M: int, F: int, D: int, num_types: int, seed: int,
+                  device: torch.device, dtype: torch.dtype) -> tuple[Proposals, SceneContext]:
     """Agents within 20 m of the origin driving up to 15 m/s along curving modes, and ``L``
-    random map points within 30 m: inputs that exercise every branch of the graph."""
-    g = torch.Generator().manual_seed(seed)
-    origins = (torch.rand(B, N, 2, generator=g) - 0.5) * 40.0
-    headings = (torch.rand(B, N, generator=g) * 2 - 1) * math.pi
-    speed = torch.rand(B, N, 1, 1, generator=g) * 1.5  # metres per 0.1 s step
-    turn = (torch.rand(B, N, M, 1, generator=g) - 0.5) * 0.06
-    ang = headings[..., None, None] + turn * torch.arange(1, F + 1).float()
+    random map points within 30 m: inputs that exercise every branch of the graph. Drawn on the
+    CPU from a seeded generator (the same values on every device), then put on ``device`` in
+    ``dtype``."""
+    cpu = torch.device("cpu")
+    g = torch.Generator(device=cpu).manual_seed(seed)
+
+    def rand(*shape: int) -> Tensor:
+        return torch.rand(*shape, generator=g, device=cpu)
+
+    origins = (rand(B, N, 2) - 0.5) * 40.0
+    headings = (rand(B, N) * 2 - 1) * math.pi
+    speed = rand(B, N, 1, 1) * 1.5  # metres per 0.1 s step
+    turn = (rand(B, N, M, 1) - 0.5) * 0.06
+    ang = headings[..., None, None] + turn * torch.arange(1, F + 1, device=cpu).float()
     traj = origins[:, :, None, None] + (torch.stack([ang.cos(), ang.sin()], -1)
                                         * speed[..., None]).cumsum(3)
-    scores = torch.softmax(torch.randn(B, N, M, generator=g), -1)
-    p = Proposals(traj, scores, torch.randn(B, N, M, D, generator=g), origins, headings)
-    pts = (torch.rand(B, L, 2, generator=g) - 0.5) * 60.0
-    s = SceneContext(pts, torch.randint(0, 5, (B, L), generator=g) % num_types,
-                     torch.ones(B, L, dtype=torch.bool))
+    scores = torch.softmax(torch.randn(B, N, M, generator=g, device=cpu), -1)
+    feats = torch.randn(B, N, M, D, generator=g, device=cpu)
+    pts = (rand(B, L, 2) - 0.5) * 60.0
+    types = torch.randint(0, 5, (B, L), generator=g, device=cpu) % num_types
+
+    def put(x: Tensor) -> Tensor:
+        return x.to(device=device, dtype=dtype if x.is_floating_point() else x.dtype)
+
+    p = Proposals(put(traj), put(scores), put(feats), put(origins), put(headings))
+    s = SceneContext(put(pts), put(types), torch.ones(B, L, dtype=torch.bool, device=device))
     return p, s
 
 
 def example_inputs(head: TRNet | DeployableHead, B: int = 2, N: int = 5, L: int = 64,
                    seed: int = 0, targets: str | None = None, T: int | None = None
                    ) -> tuple[Tensor, ...]:
-    """Random inputs of the head's sizes (for tracing; none of the sizes may be 0 or 1), for
-    ``targets`` (default: the module's, or ``"index"``); the index form lists ``T`` targets
-    (default ``N - 2``, at least 2: a size distinct from ``N``)."""
+    """Random inputs of the head's sizes (for tracing; none of the sizes may be 0 or 1), on the
+    head's device and in its dtype, for ``targets`` (default: the module's, or ``"index"``); the
+    index form lists ``T`` targets (default ``N - 2``, at least 2: a size distinct from ``N``)."""
     if targets is None:
         targets = head.targets if isinstance(head, DeployableHead) else "index"
     cfg = head.config
+    w = next(head.parameters())
     p, s = _random_batch(B, N, L, cfg.num_modes, cfg.horizon, cfg.feature_dim,
-                         cfg.num_point_types, seed)
+                         cfg.num_point_types, seed, w.device, w.dtype)
     if targets == "index":
         T = max(2, N - 2) if T is None else T
-        g = torch.Generator().manual_seed(seed + 2)
-        index = torch.stack([torch.randperm(N, generator=g)[:T] for _ in range(B)]) \
-            if T <= N else torch.randint(0, N, (B, T), generator=g)
+        cpu = torch.device("cpu")
+        g = torch.Generator(device=cpu).manual_seed(seed + 2)
+        index = torch.stack([torch.randperm(N, generator=g, device=cpu)[:T] for _ in range(B)]) \
+            if T <= N else torch.randint(0, N, (B, T), generator=g, device=cpu)
         x = graph_inputs(p, s, targets="mask")
-        return tuple(t.clone() for t in (*x[:6], index, torch.ones(B, T, dtype=torch.bool),
+        return tuple(t.clone() for t in (*x[:6], index.to(w.device),
+                                         torch.ones(B, T, dtype=torch.bool, device=w.device),
                                          *x[7:]))
     # distinct tensors: torch.export would merge aliased inputs (target_mask is agent_mask)
     return tuple(t.clone() for t in graph_inputs(p, s, targets="mask"))

@@ -42,7 +42,7 @@ def _to_tensor(name: str, x: object) -> Tensor:
     if isinstance(x, np.ndarray):
         if x.dtype == object:
             _fail(name, "a numeric array", "an object array")
-        return torch.as_tensor(np.ascontiguousarray(x))
+        return torch.as_tensor(np.ascontiguousarray(x), device="cpu")
     if isinstance(x, Tensor):
         return x.detach().cpu()
     _fail(name, "a torch.Tensor or numpy.ndarray", type(x).__name__)
@@ -96,7 +96,7 @@ def _prepare(trajectories: object, scores: object, future: object,
     fut = _as_float64("future", future)
     _check_shape("future", fut, [S, F, 2], ("S", "F", "2"))
     if future_mask is None:
-        mask = torch.ones(S, F, dtype=torch.bool)
+        mask = torch.ones(S, F, dtype=torch.bool, device=traj.device)
     else:
         mask = _to_tensor("future_mask", future_mask)
         if mask.dtype != torch.bool:
@@ -118,14 +118,15 @@ def _prepare(trajectories: object, scores: object, future: object,
     num_skipped = int(S - index.numel())
     if num_skipped:
         traj, sc, fut, mask = traj[keep], sc[keep], fut[keep], mask[keep]
-    fut = torch.where(mask[..., None], fut, torch.zeros((), dtype=torch.float64))
+    fut = torch.where(mask[..., None], fut, fut.new_zeros(()))
     return _Inputs(traj, sc, fut, mask, index, num_skipped)
 
 
 def _check_config(k: object, miss_threshold: object, convention: object) -> None:
     if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
         _fail("k", "an integer >= 1", repr(k))
-    if (isinstance(miss_threshold, bool) or not isinstance(miss_threshold, (int, float, np.floating))
+    if (isinstance(miss_threshold, bool)
+            or not isinstance(miss_threshold, (int, float, np.floating))
             or not math.isfinite(miss_threshold) or miss_threshold < 0):
         _fail("miss_threshold", "a finite number >= 0 (metres)", repr(miss_threshold))
     if convention not in CONVENTIONS:
@@ -157,13 +158,13 @@ def _mode_errors(inp: _Inputs) -> _ModeErrors:
     # numpy's sqrt is correctly rounded; torch's vectorised CPU sqrt is not always (1 ulp off).
     dist = torch.from_numpy(np.sqrt((dx * dx + dy * dy).numpy()))  # [S,M,F]
     valid = inp.mask[:, None, :].expand_as(dist)
-    zero = torch.zeros((), dtype=torch.float64)
+    zero = dist.new_zeros(())
     count = inp.mask.sum(dim=1).to(torch.float64)  # [S]
     ade = _ordered_sum(torch.where(valid, dist, zero), dim=2) / count[:, None]
     F = inp.mask.shape[1]
-    last = torch.where(inp.mask, torch.arange(F), -1).amax(dim=1)  # [S]
+    last = torch.where(inp.mask, torch.arange(F, device=inp.mask.device), -1).amax(dim=1)  # [S]
     fde = dist.gather(2, last[:, None, None].expand(-1, dist.shape[1], 1)).squeeze(2)
-    max_dist = torch.where(valid, dist, torch.full((), -math.inf, dtype=torch.float64)).amax(2)
+    max_dist = torch.where(valid, dist, dist.new_full((), -math.inf)).amax(2)
     return _ModeErrors(ade, fde, max_dist, inp.scores, inp.index, inp.num_skipped)
 
 
@@ -255,7 +256,8 @@ def _mean(x: Tensor) -> float:
 
 def _reduce(parts: Sequence[PerSample]) -> dict:
     def cat(name: str) -> Tensor:
-        return torch.cat([getattr(p, name) for p in parts]) if parts else torch.zeros(0)
+        return (torch.cat([getattr(p, name) for p in parts]) if parts
+                else torch.zeros(0, dtype=torch.float64, device="cpu"))
 
     miss = cat("miss")
     n = int(miss.numel())
@@ -352,7 +354,7 @@ class ForecastMetrics:
         "brier_minFDE"}``, each ``[S']`` float64 (``MR``: 1.0 for a miss), in update order."""
         def cat(name: str) -> Tensor:
             return (torch.cat([getattr(p, name) for p in self._parts]) if self._parts
-                    else torch.zeros(0, dtype=torch.float64))
+                    else torch.zeros(0, dtype=torch.float64, device="cpu"))
 
         return {"minADE": cat("min_ade"), "minFDE": cat("min_fde"),
                 "MR": cat("miss").to(torch.float64), "brier_minFDE": cat("brier_fde")}
@@ -403,10 +405,12 @@ def paired_bootstrap(a: ArrayLike, b: ArrayLike, resamples: int = 10_000, level:
     n = diff.numel()
     g = torch.Generator().manual_seed(int(seed))
     rows = max(1, (1 << 22) // n)  # resamples per chunk: at most ~4M indices at a time
-    means = torch.cat([diff[torch.randint(0, n, (min(rows, resamples - i), n), generator=g)]
-                       .mean(1) for i in range(0, resamples, rows)])
+    means = torch.cat([diff[torch.randint(0, n, (min(rows, resamples - i), n), generator=g,
+                                          device=diff.device)].mean(1)
+                       for i in range(0, resamples, rows)])
     tail = (1.0 - float(level)) / 2
-    lo, hi = torch.quantile(means, torch.tensor([tail, 1.0 - tail], dtype=torch.float64)).tolist()
+    q = torch.tensor([tail, 1.0 - tail], dtype=torch.float64, device=means.device)
+    lo, hi = torch.quantile(means, q).tolist()
     base = _mean(a64)
     scale = (1.0 / base) if base != 0 else math.nan
     return {"change": _mean(diff) * scale, "ci": [lo * scale, hi * scale],

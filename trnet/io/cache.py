@@ -90,8 +90,8 @@ def _write_cache_into(batches: Iterable[tuple[Proposals, SceneContext, Tensor, T
     def flush() -> None:
         if not counts:
             return
-        agents = torch.tensor([0] + [c[0] for c in counts]).cumsum(0)
-        points = torch.tensor([0] + [c[1] for c in counts]).cumsum(0)
+        agents = torch.tensor([0] + [c[0] for c in counts], device="cpu").cumsum(0)
+        points = torch.tensor([0] + [c[1] for c in counts], device="cpu").cumsum(0)
         tensors = {k: torch.cat(v) for k, v in buf.items()}
         tensors["agent_offsets"], tensors["point_offsets"] = agents, points
         path = save_tensors(directory / sh.shard_name(len(shards)), tensors,
@@ -209,11 +209,15 @@ class ProposalCache:
         ao, po = self._offsets[s]
         a0, a1, p0, p1 = int(ao[j]), int(ao[j + 1]), int(po[j]), int(po[j + 1])
         out = {}
-        for k in ("trajectories", "scores", "features", "origins", "headings", "target", "future",
-                  "future_mask"):
-            out[k] = f.get_slice(k)[a0:a1]
-        out["points"] = f.get_slice("points")[p0:p1]
-        out["point_types"] = f.get_slice("point_types")[p0:p1]
+        # safetensors' get_slice makes its tensors with torch.asarray and no device, so on
+        # PyTorch's default device (torch.set_default_device("cuda") would put every slice on
+        # the GPU, one copy per field); the shard is on the CPU, and so are its slices
+        with torch.device("cpu"):
+            for k in ("trajectories", "scores", "features", "origins", "headings", "target",
+                      "future", "future_mask"):
+                out[k] = f.get_slice(k)[a0:a1]
+            out["points"] = f.get_slice("points")[p0:p1]
+            out["point_types"] = f.get_slice("point_types")[p0:p1]
         return out
 
     def collate(self, items: Sequence[dict[str, Tensor]], ids: list[str]) -> CachedBatch:
@@ -224,8 +228,8 @@ class ProposalCache:
         scene = SceneContext.from_list([x["points"] for x in items],
                                        [x["point_types"] for x in items])
         n = p.num_agents
-        fut = torch.zeros(len(items), n, p.horizon, 2)
-        fm = torch.zeros(len(items), n, p.horizon, dtype=torch.bool)
+        fut = p.trajectories.new_zeros(len(items), n, p.horizon, 2)
+        fm = torch.zeros(len(items), n, p.horizon, dtype=torch.bool, device=fut.device)
         for b, x in enumerate(items):
             fut[b, : x["future"].shape[0]] = x["future"]
             fm[b, : x["future"].shape[0]] = x["future_mask"].bool()
@@ -236,7 +240,8 @@ class ProposalCache:
                 ) -> Iterator[CachedBatch]:
         idx = list(range(len(self))) if indices is None else list(indices)
         if shuffle:
-            perm = torch.randperm(len(idx), generator=generator).tolist()
+            device = generator.device if generator is not None else "cpu"
+            perm = torch.randperm(len(idx), generator=generator, device=device).tolist()
             idx = [idx[i] for i in perm]
         ids = self.index["scene_ids"]
         for k in range(0, len(idx), batch_size):

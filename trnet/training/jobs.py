@@ -27,7 +27,6 @@ from trnet.evaluation.evaluators import evaluate_cache
 from trnet.heads import build_head, load_head
 from trnet.io.atomic import atomic_write_text
 from trnet.io.cache import CachedBatch, ProposalCache, cache_first_stage, write_cache
-from trnet.model.trnet import TRNet
 from trnet.training.loop import TrainConfig, epoch_indices, fit
 
 
@@ -206,11 +205,8 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: Train
 
 
 def _save_head(head: nn.Module, directory: Path, cache: ProposalCache) -> None:
-    """``save_pretrained`` with the cache's provenance where the head records one (TRNet)."""
-    if isinstance(head, TRNet):
-        head.save_pretrained(directory, provenance=cache.provenance)
-    else:
-        head.save_pretrained(directory)  # type: ignore[operator]
+    """``save_pretrained`` with the cache's provenance (every head type records it)."""
+    head.save_pretrained(directory, provenance=cache.provenance)  # type: ignore[operator]
 
 
 def _unwrap(m: nn.Module) -> nn.Module:

@@ -121,7 +121,7 @@ def epoch_indices(n: int, epoch: int, seed: int, rank: int, world: int,
     order = list(range(n))
     if shuffle:
         g = torch.Generator().manual_seed(seed * 1000003 + epoch)
-        order = torch.randperm(n, generator=g).tolist()
+        order = torch.randperm(n, generator=g, device="cpu").tolist()
     if world > 1:
         per = -(-n // world)
         order = (order * (1 + (per * world) // max(1, n)))[: per * world]
@@ -168,7 +168,7 @@ def load_train_state(path: Path, model: nn.Module, optimizer: torch.optim.Optimi
     optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
     if scheduler is not None and meta.get("scheduler") is not None:
         scheduler.load_state_dict(meta["scheduler"])
-    torch.set_rng_state(torch.tensor(meta["torch_rng"], dtype=torch.uint8))
+    torch.set_rng_state(torch.tensor(meta["torch_rng"], dtype=torch.uint8, device="cpu"))
     return meta
 
 
