@@ -93,7 +93,8 @@ def test_export_without_the_deploy_extra_says_how_before_writing(tmp_path, capsy
                        "--out", str(out / "head"))
     assert code == 2
     assert "pip install 'trnet[deploy]'" in err and "--no-onnx" in err
-    assert f"missing: {missing}" in err
+    listed = err.split("missing: ", 1)[1].split(")", 1)[0].split(", ")
+    assert missing in listed  # (on the README's install, without the extra, both are listed)
     assert not any(out.iterdir())  # nothing written, not even the .pt2
 
 
@@ -101,7 +102,7 @@ def test_export_no_onnx_skips_the_check(monkeypatch):
     from trnet.cli import commands
 
     monkeypatch.setitem(sys.modules, "onnxscript", None)
-    assert commands.missing_onnx_modules() == ["onnxscript"]
+    assert "onnxscript" in commands.missing_onnx_modules()
     called: dict = {}
     module = importlib.import_module("trnet.deploy.export")  # (trnet.deploy.export, the module)
     monkeypatch.setattr(module, "export", lambda *a, **k: called.setdefault("k", k) and {})
