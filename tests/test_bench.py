@@ -195,3 +195,20 @@ def test_latency_bench_rows_and_their_ratio_to_eager():
                 assert math.isfinite(row["max_diff_vs_eager"])
         assert isinstance(rows["torch.compile"]["skipped"], str)  # compile=False
     assert r["export_program_s"] > 0
+
+
+def test_device_bench_runs_its_table_at_tiny_sizes_on_the_cpu(tmp_path):
+    """`trnet bench --device cuda`'s code (trnet.bench.cuda) takes any device: the structure of
+    its table and JSON, at tiny sizes on the CPU (the GPU run is examples/gpu/check.sh)."""
+    from trnet.bench import cuda as device_bench
+
+    lines = []
+    r = device_bench.run("cpu", quick=True, json_path=str(tmp_path / "b.json"),
+                         latency_scenes=(("tiny", 5, 60, 1, 3.0),), cache_batches=1,
+                         batch_size=2, hivt_steps=1, hivt_batch=2, log=lines.append)
+    assert json.loads((tmp_path / "b.json").read_text())["device"] == "cpu"
+    assert positive_finite(r["latency"]["tiny"]["eager"]["p50_ms"])
+    assert "skipped" in r["latency"]["tiny"]["torch.compile"]  # --quick
+    assert positive_finite(r["cache"]["train_scenes_per_s"]) and r["cache"]["scenes"] == 2
+    assert positive_finite(r["hivt_train"]["steps_per_s"])
+    assert any(line.startswith("| machine") for line in "\n".join(lines).splitlines())

@@ -140,3 +140,18 @@ def test_evaluate_without_targets_names_callable_adapter_targets():
     with pytest.raises(ValueError, match=r"CallableAdapter\(fn, targets=targets\), where "
                                          r"targets\(batch\) returns \(future \[B,N,F,2\]"):
         targets_of(CallableAdapter(lambda p, b: None), "trnet.evaluate")
+
+
+@pytest.mark.parametrize("command", [["train", "--cache", "C", "--out", "O"],
+                                     ["cache", "--adapter", "cv", "--data", "sim:D", "--out", "O"],
+                                     ["eval", "--cache", "C", "--head", "H"], ["bench"]])
+def test_device_is_checked_in_one_line(command, capsys):
+    from trnet.cli import main
+
+    assert main([*command, "--device", "gpu"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "--device" in err and "'gpu'" in err and "cuda:N" in err
+    if not torch.cuda.is_available():
+        assert main([*command, "--device", "cuda"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert "\n" not in err and "--device" in err and "'cuda'" in err and "expected cpu" in err

@@ -9,6 +9,7 @@
                --json OUT.json
     trnet eval --cache CACHE --head DIR --json OUT.json
     trnet bench [--quick] [--latency] [--hivt-train 2 --data av1:DIR --map navmap:DIR]
+    trnet bench --device cuda [--quick] [--json OUT.json]   one table on the GPU
     trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask] [--aot]
                  [--no-onnx]                  a .pt2 program and ONNX file (ONNX: trnet[deploy])
 
@@ -31,6 +32,7 @@ from pathlib import Path
 
 from trnet.adapter import check_adapter_name, load_first_stage
 from trnet.adapters.constant_velocity import load_first_stage as cv_first_stage
+from trnet.data.device import DEVICE_HELP, resolve_device
 from trnet.evaluation import evaluators as ev
 from trnet.io import weights
 from trnet.training import jobs as training_jobs
@@ -106,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--val-fraction", type=float, default=0.0,
                    help="validation split that picks the kept epoch: this fraction of the "
                         "cache (its last scenes); 0 (default): every 10th scene")
+    p.add_argument("--device", default="cpu", help=DEVICE_HELP + " (under torchrun, cuda: "
+                   "each rank on cuda:LOCAL_RANK, nccl)")
     p.set_defaults(func=cmd_train)
 
     p = sub.add_parser("cache", help="run a frozen first stage once and cache its proposals")
@@ -116,6 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="the cache folder to write")
     p.add_argument("--batch-size", type=int, default=32, help="scenes per first-stage batch")
     _add_data_args(p)
+    p.add_argument("--device", default="cpu", help=DEVICE_HELP + " (the first stage)")
     p.set_defaults(func=cmd_cache)
 
     p = sub.add_parser("eval", help="first stage vs refined metrics")
@@ -134,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="top-k (repeatable; the first is the headline). Default 6 and 1")
     p.add_argument("--batch-size", type=int, default=32, help="scenes per batch")
     _add_data_args(p, required=False)
+    p.add_argument("--device", default="cpu", help=DEVICE_HELP)
     p.set_defaults(func=cmd_eval)
 
     p = sub.add_parser("bench", help="speed and memory, as ratios against baselines")
@@ -151,6 +157,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--latency", action="store_true",
                    help="p50/p99 at batch 1, one thread: eager edges/dense, torch.compile, "
                         ".pt2, onnxruntime (trnet bench --latency --no-core for that alone)")
+    p.add_argument("--device", default="cpu",
+                   help="cpu (default: the benchmarks above) or cuda / cuda:N: one table on that "
+                        "GPU (latency at batch 1, a head's training on a cache, HiVT-64 "
+                        "training steps), the GPU named")
     p.set_defaults(func=cmd_bench)
 
     p = sub.add_parser("export", help="a head as a torch.export program (.pt2) and ONNX file")
@@ -235,7 +245,8 @@ def _train_cfg(args: argparse.Namespace):  # type: ignore[no-untyped-def]
 def cmd_train(args: argparse.Namespace) -> int:
     from trnet.training.loop import init_distributed
 
-    init_distributed()
+    resolve_device(args.device)  # a bad --device first, before anything starts
+    _, _, device = init_distributed(args.device)
     if bool(args.cache) == bool(args.first_stage):
         raise ValueError("trnet train: expected exactly one of --cache CACHE (a TRNet head) or "
                          "--first-stage baseline --data SPEC")
@@ -254,7 +265,8 @@ def cmd_train(args: argparse.Namespace) -> int:
         idx = list(range(n - n_val))
         training_jobs.train_head(cache, args.out, hcfg, tcfg, indices=idx,
                         val_indices=list(range(n - n_val, n)) or None,
-                        resume=not args.no_resume, allow_extend=args.extend)
+                        resume=not args.no_resume, allow_extend=args.extend,
+                        device=None if device.type == "cpu" else device)
         print(f"wrote {Path(args.out) / 'trnet'}")
         return 0
     if not args.data:
@@ -265,7 +277,8 @@ def cmd_train(args: argparse.Namespace) -> int:
                           use_map=args.map is not None or not args.data.startswith("av1"))
     scenes = load_split(args, bcfg.past, bcfg.horizon)
     training_jobs.train_baseline(scenes, args.out, bcfg, tcfg, resume=not args.no_resume,
-                        allow_extend=args.extend)
+                        allow_extend=args.extend,
+                        device=None if device.type == "cpu" else device)
     weights.write_weights_info(args.out, {"adapter": "baseline", "past": bcfg.past,
                                        "future": bcfg.horizon,
                                        "map": args.map.split(":")[0] if args.map else None,
@@ -312,7 +325,14 @@ def warn_no_map(args: argparse.Namespace, command: str) -> None:
               file=sys.stderr)
 
 
+def _device_arg(args: argparse.Namespace):  # type: ignore[no-untyped-def]
+    """``--device`` checked; ``None`` for the CPU (the code paths of a run without it)."""
+    dev = resolve_device(args.device)
+    return None if dev.type == "cpu" else dev
+
+
 def cmd_cache(args: argparse.Namespace) -> int:
+    device = _device_arg(args)
     info, first = _first_stage(args)  # checks the --adapter name first
     warn_no_map(args, "cache")  # once the arguments are known to be good, before any reading
     scenes = load_split(args, info.get("past", 20), info.get("future", 30))
@@ -320,7 +340,8 @@ def cmd_cache(args: argparse.Namespace) -> int:
         first = cv_first_stage(None, info["past"], info["future"], dt=scenes[0].dt)
     training_jobs.build_cache(first, scenes, args.out, batch_size=args.batch_size,
                      meta={"adapter": args.adapter, "weights": str(args.weights),
-                           "data": args.data, "map": args.map, "split": args.split})
+                           "data": args.data, "map": args.map, "split": args.split},
+                     device=device)
     print(f"wrote {args.out} ({len(scenes)} scenes)")
     return 0
 
@@ -328,6 +349,7 @@ def cmd_cache(args: argparse.Namespace) -> int:
 def cmd_eval(args: argparse.Namespace) -> int:
     from trnet.model.trnet import TRNet
 
+    device = _device_arg(args)
     ks = tuple(args.k or (6, 1))
     if args.cache:
         from trnet.io.cache import ProposalCache
@@ -341,7 +363,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         head = TRNet.from_pretrained(args.head)
         warn_if_other_first_stage(args.head, cache)
         result = ev.evaluate_cache(head, cache, convention=args.convention, ks=ks,
-                                     batch_size=args.batch_size)
+                                     batch_size=args.batch_size, device=device)
     else:
         if args.adapter:
             check_adapter_name(args.adapter)  # before the other arguments it would need
@@ -361,7 +383,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         else:
             head = None  # --adapter cv alone: the floor's own table
         result = ev.evaluate_two_stage(first, head, scenes, convention=args.convention, ks=ks,
-                                         batch_size=args.batch_size)
+                                         batch_size=args.batch_size, device=device)
     print(ev.format_table(result))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -373,8 +395,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
 def cmd_bench(args: argparse.Namespace) -> int:
     from trnet.bench import suite as bench
 
+    device = _device_arg(args)
     if bool(args.cache) != bool(args.head):
         raise SystemExit("trnet bench: --cache and --head go together")
+    if device is not None:
+        from trnet.bench import cuda as cuda_bench
+
+        cuda_bench.run(device, quick=args.quick, json_path=args.json, cache=args.cache,
+                       head=args.head)
+        return 0
     bench.run(quick=args.quick, json_path=args.json, hivt=args.hivt, cache=args.cache,
               head=args.head, core=not args.no_core, latency=args.latency,
               hivt_train=args.hivt_train, data=args.data, map_source=args.map)

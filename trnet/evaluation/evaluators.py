@@ -29,6 +29,7 @@ from torch import nn
 
 from trnet.adapter import FirstStage, targets_of
 from trnet.data.batch import scene_batches
+from trnet.data.device import to_device
 from trnet.data.scene import Scene
 from trnet.evaluation.metrics import ForecastMetrics, paired_bootstrap
 from trnet.io.cache import ProposalCache
@@ -84,17 +85,21 @@ def summarise(first: dict[int, ForecastMetrics], refined: dict[int, ForecastMetr
 @torch.no_grad()
 def cache_metrics(heads: dict[str, nn.Module | None], cache: ProposalCache,
                   indices: Sequence[int] | None = None, convention: str = "argoverse",
-                  ks: Sequence[int] = (6, 1), batch_size: int = 64
+                  ks: Sequence[int] = (6, 1), batch_size: int = 64,
+                  device: str | torch.device | None = None
                   ) -> dict[str, dict[int, ForecastMetrics]]:
     """Metrics of several heads on the same cached scenes, in one pass over the cache:
     ``{name: {k: ForecastMetrics}}`` on the target agents; a ``None`` head is the first stage.
     The per-sample values (``ForecastMetrics.samples()``) are paired across heads, which is
-    what :func:`trnet.metrics.paired_bootstrap` needs."""
+    what :func:`trnet.metrics.paired_bootstrap` needs. ``device``: where the heads run (they
+    are moved there) and the batches go; the metrics are accumulated on the CPU."""
     out = {name: new_metrics(convention, ks) for name in heads}
     for h in heads.values():
         if h is not None:
+            if device is not None:
+                h.to(device)
             h.eval()
-    for b in cache.batches(batch_size, indices):
+    for b in cache.batches(batch_size, indices, device=device):
         p = b.proposals
         for name, h in heads.items():
             r = p if h is None else h(p, b.scene)  # Proposals or Refined
@@ -109,28 +114,32 @@ ABLATION_PAIRS = (("first", "pia"), ("first", "tqsa"), ("first", "both"), ("pia"
 
 def evaluate_cache(head: nn.Module | None, cache: ProposalCache,
                    indices: Sequence[int] | None = None, convention: str = "argoverse",
-                   ks: Sequence[int] = (6, 1), batch_size: int = 64, paired: bool = True) -> dict:
+                   ks: Sequence[int] = (6, 1), batch_size: int = 64, paired: bool = True,
+                   device: str | torch.device | None = None) -> dict:
     """First stage vs refined metrics on the target agents of cached scenes; with ``paired``
-    (and a head), ``result["paired"]``: the paired bootstrap of refined against first stage."""
+    (and a head), ``result["paired"]``: the paired bootstrap of refined against first stage.
+    ``device``: where the head runs (:func:`cache_metrics`)."""
     if head is None:
-        ms = cache_metrics({"first": None}, cache, indices, convention, ks, batch_size)
+        ms = cache_metrics({"first": None}, cache, indices, convention, ks, batch_size,
+                           device=device)
         return summarise(ms["first"], ms["first"], ks, convention)
     return evaluate_heads({"refined": head}, cache, indices, convention, ks, batch_size,
-                          pairs=(), paired=paired)[0]["refined"]
+                          pairs=(), paired=paired, device=device)[0]["refined"]
 
 
 def evaluate_heads(heads: dict[str, nn.Module], cache: ProposalCache,
                    indices: Sequence[int] | None = None, convention: str = "argoverse",
                    ks: Sequence[int] = (6, 1), batch_size: int = 64,
-                   pairs: Sequence[tuple[str, str]] | None = None, paired: bool = True
-                   ) -> tuple[dict[str, dict], dict]:
+                   pairs: Sequence[tuple[str, str]] | None = None, paired: bool = True,
+                   device: str | torch.device | None = None) -> tuple[dict[str, dict], dict]:
     """:func:`evaluate_cache` for several heads in one pass over the cache.
 
     Returns ``({name: result}, comparisons)``: each result as :func:`evaluate_cache` gives it
     (with ``"paired"``: that head against the first stage), and the paired bootstraps of
     ``pairs`` (default :data:`ABLATION_PAIRS`; names: the heads' and ``"first"``)."""
     pairs = ABLATION_PAIRS if pairs is None else tuple(pairs)
-    ms = cache_metrics({"first": None, **heads}, cache, indices, convention, ks, batch_size)
+    ms = cache_metrics({"first": None, **heads}, cache, indices, convention, ks, batch_size,
+                       device=device)
     vs_first = [("first", name) for name in heads if ("first", name) not in pairs]
     both = paired_comparison(ms, (*pairs, *vs_first), k=ks[0]) if paired else {}
     results = {}
@@ -191,6 +200,8 @@ def format_paired(paired: dict) -> str:
 
 def _update(ms: dict[int, ForecastMetrics], traj, scores, future, fmask, tmask) -> None:  # type: ignore
     t, s, f, m = _target_samples(traj, scores, future, fmask, tmask)
+    if t.device.type != "cpu":  # the metrics (and their bootstrap) are kept on the CPU
+        t, s, f, m = t.cpu(), s.cpu(), f.cpu(), m.cpu()
     for metric in ms.values():
         metric.update(t, s, f, m)
 
@@ -200,18 +211,25 @@ def evaluate_batches(predictor: nn.Module, adapter: Any, head: nn.Module | None,
                      batches: Iterable[Any], convention: str = "argoverse",
                      ks: Sequence[int] = (6, 1), progress: bool = True,
                      total: int | None = None,
-                     on_batch: Callable[..., None] | None = None) -> dict:
+                     on_batch: Callable[..., None] | None = None,
+                     device: str | torch.device | None = None) -> dict:
     """Run ``adapter(predictor, batch)`` and ``head`` over ``batches`` and compare them: the
     result dict of :func:`format_table`, with the paired bootstrap of minFDE and MR at
     ``ks[0]`` under ``"paired"``. ``head=None`` evaluates the first stage alone.
-    ``on_batch(batch, proposals, scene, refined)`` sees every batch's outputs (pictures)."""
-
+    ``on_batch(batch, proposals, scene, refined)`` sees every batch's outputs (pictures).
+    ``device``: the predictor and the head are moved there, and each batch
+    (:func:`trnet.data.device.to_device`, ``non_blocking=True``)."""
     targets = targets_of(adapter, "trnet.evaluate")  # before any batch runs
     fm, rm = new_metrics(convention, ks), new_metrics(convention, ks)
+    if device is not None:
+        predictor.to(device)
+        if head is not None:
+            head.to(device)
     predictor.eval()
     if head is not None:
         head.eval()
     for batch in progress_bar(batches, desc="evaluating", total=total, disable=not progress):
+        batch = to_device(batch, device)
         p, scene = adapter(predictor, batch)
         fut, fmask = targets(batch)
         _update(fm, p.trajectories, p.scores, fut, fmask, p.target_mask)
@@ -233,13 +251,15 @@ def evaluate_batches(predictor: nn.Module, adapter: Any, head: nn.Module | None,
 def evaluate_two_stage(first: FirstStage, head: nn.Module | None, scenes: Sequence[Scene],
                        convention: str = "argoverse", ks: Sequence[int] = (6, 1),
                        batch_size: int = 32, progress: bool = True,
-                       on_batch: Callable[..., None] | None = None) -> dict:
+                       on_batch: Callable[..., None] | None = None,
+                       device: str | torch.device | None = None) -> dict:
     """Run both stages on ``scenes`` (no cache) and compare them; ``head=None`` evaluates the
-    first stage alone (``"refined": None``); ``on_batch`` as in :func:`evaluate_batches`."""
+    first stage alone (``"refined": None``); ``on_batch`` and ``device`` as in
+    :func:`evaluate_batches`."""
     return evaluate_batches(first.predictor, first.adapter, head,
                             scene_batches(scenes, first.make_batch, batch_size), convention, ks,
                             progress, total=math.ceil(len(scenes) / batch_size),
-                            on_batch=on_batch)
+                            on_batch=on_batch, device=device)
 
 
 def format_table(result: dict) -> str:

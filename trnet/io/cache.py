@@ -37,6 +37,7 @@ import torch
 from safetensors import SafetensorError, safe_open
 from torch import Tensor
 
+from trnet.data.device import is_cuda, to_device
 from trnet.errors import DataError
 from trnet.io import shards as sh
 from trnet.io.atomic import atomic_write_text, building_dir
@@ -60,6 +61,11 @@ class CachedBatch:
     future: Tensor  # [B,N,F,2]
     future_mask: Tensor  # [B,N,F]
     scene_ids: list[str]
+
+    def to(self, device: str | torch.device, pin_memory: bool = False) -> CachedBatch:
+        """Every tensor on ``device`` (``non_blocking=True``; ``pin_memory``: through pinned host
+        memory when ``device`` is CUDA)."""
+        return to_device(self, device, pin=pin_memory)
 
 
 def write_cache(batches: Iterable[tuple[Proposals, SceneContext, Tensor, Tensor, list[str]]],
@@ -236,8 +242,12 @@ class ProposalCache:
         return CachedBatch(p, scene, fut, fm, ids)
 
     def batches(self, batch_size: int, indices: Sequence[int] | None = None,
-                shuffle: bool = False, generator: torch.Generator | None = None
-                ) -> Iterator[CachedBatch]:
+                shuffle: bool = False, generator: torch.Generator | None = None,
+                device: str | torch.device | None = None) -> Iterator[CachedBatch]:
+        """Batches of ``batch_size`` scenes of ``indices`` (default all, in order). ``device``
+        (default: where the cache is read, the CPU): each batch is moved there with
+        ``non_blocking=True``, through pinned memory when it is a CUDA device."""
+        pin = is_cuda(device)
         idx = list(range(len(self))) if indices is None else list(indices)
         if shuffle:
             device = generator.device if generator is not None else "cpu"
@@ -246,7 +256,8 @@ class ProposalCache:
         ids = self.index["scene_ids"]
         for k in range(0, len(idx), batch_size):
             chunk = idx[k:k + batch_size]
-            yield self.collate([self[i] for i in chunk], [ids[i] for i in chunk])
+            batch = self.collate([self[i] for i in chunk], [ids[i] for i in chunk])
+            yield batch if device is None else batch.to(device, pin_memory=pin)
 
 
 def cache_first_stage(propose: Callable[[Any], tuple[Proposals, SceneContext]],

@@ -22,6 +22,7 @@ from trnet.adapter import FirstStage
 from trnet.adapters.baseline import BaselineConfig, BaselinePredictor
 from trnet.config import TRNetConfig
 from trnet.data.batch import chunks, collate, scene_batches
+from trnet.data.device import is_cuda, to_device
 from trnet.data.scene import Scene
 from trnet.evaluation.evaluators import evaluate_cache
 from trnet.heads import build_head, load_head
@@ -32,18 +33,22 @@ from trnet.training.loop import TrainConfig, epoch_indices, fit
 
 def train_baseline(scenes: Sequence[Scene], out_dir: str | Path, bcfg: BaselineConfig,
                    tcfg: TrainConfig, max_agents: int = 64, progress: bool = True,
-                   resume: bool = True, allow_extend: bool = False) -> BaselinePredictor:
+                   resume: bool = True, allow_extend: bool = False,
+                   device: str | torch.device | None = None) -> BaselinePredictor:
     """Train the built-in predictor on ``scenes``; its weights go to ``out_dir/first_stage``.
-    A resume must be the same run (scene ids, predictor and training config)."""
+    A resume must be the same run (scene ids, predictor and training config). ``device``: where
+    it trains (the batches are moved there with ``non_blocking=True``)."""
     torch.manual_seed(tcfg.seed)
     model = BaselinePredictor(bcfg)
+    if device is not None:
+        model.to(device)
     out = Path(out_dir)
 
     def batches(epoch: int, rank: int, world: int) -> Iterator[Any]:
         order = epoch_indices(len(scenes), epoch, tcfg.seed, rank, world)
         for part in chunks(order, tcfg.batch_size):
-            yield collate([scenes[i] for i in part], bcfg.past, bcfg.horizon,
-                          max_agents=max_agents)
+            yield to_device(collate([scenes[i] for i in part], bcfg.past, bcfg.horizon,
+                                    max_agents=max_agents), device, pin=is_cuda(device))
 
     def loss(m: nn.Module, batch: Any) -> dict:
         return {"total": _unwrap(m).loss(m(batch), batch)}
@@ -60,13 +65,18 @@ def train_baseline(scenes: Sequence[Scene], out_dir: str | Path, bcfg: BaselineC
 
 
 def build_cache(first: FirstStage, scenes: Sequence[Scene], out_dir: str | Path,
-                batch_size: int = 32, meta: dict | None = None, progress: bool = True) -> Path:
-    """Run the frozen first stage once over ``scenes`` and write a proposal cache."""
+                batch_size: int = 32, meta: dict | None = None, progress: bool = True,
+                device: str | torch.device | None = None) -> Path:
+    """Run the frozen first stage once over ``scenes`` and write a proposal cache. ``device``:
+    where the first stage runs (the cache is written from the CPU either way)."""
+    if device is not None:
+        first.predictor.to(device)
     first.predictor.eval()
     targets = first.adapter.targets
-    return cache_first_stage(lambda b: first.adapter(first.predictor, b), targets,
-                             scene_batches(scenes, first.make_batch, batch_size), out_dir,
-                             meta=meta, progress=progress)
+    batches = (to_device(b, device, pin=is_cuda(device))
+               for b in scene_batches(scenes, first.make_batch, batch_size))
+    return cache_first_stage(lambda b: first.adapter(first.predictor, b), targets, batches,
+                             out_dir, meta=meta, progress=progress)
 
 
 def build_out_of_fold_cache(scenes: Sequence[Scene], train_first: Callable[[Sequence[Scene], Path],
@@ -126,7 +136,8 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: Train
                indices: Sequence[int] | None = None, progress: bool = True,
                resume: bool = True, val_indices: Sequence[int] | None = None,
                stop_after_epochs: int | None = None, convention: str = "argoverse",
-               k: int | None = None, allow_extend: bool = False) -> nn.Module:
+               k: int | None = None, allow_extend: bool = False,
+               device: str | torch.device | None = None) -> nn.Module:
     """Train a head (``hcfg``: a :class:`TRNetConfig`, or a SmartRefine config) on cached
     proposals (the first stage never runs) and keep its best epoch on validation; the head goes
     to ``out_dir/trnet``.
@@ -139,10 +150,14 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: Train
     ``out_dir/trnet/selection.json`` records the kept epoch and the validation curve.
     A resume must be the same run (cache content, split, head and training config; see
     :func:`trnet.train.fit`); ``allow_extend`` lets it run more epochs on purpose.
+    ``device``: where the head trains and is validated (batches moved with ``non_blocking=True``
+    through pinned memory on CUDA); the returned head is the saved one, on the CPU.
     """
 
     torch.manual_seed(tcfg.seed)
     head = build_head(hcfg)
+    if device is not None:
+        head.to(device)
     idx = list(range(len(cache))) if indices is None else list(indices)
     if val_indices is None:
         idx, val = carve_validation(idx)
@@ -154,14 +169,14 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: Train
 
     def batches(epoch: int, rank: int, world: int) -> Iterator[CachedBatch]:
         order = [idx[i] for i in epoch_indices(len(idx), epoch, tcfg.seed, rank, world)]
-        return cache.batches(tcfg.batch_size, order)
+        return cache.batches(tcfg.batch_size, order, device=device)
 
     def loss(m: nn.Module, b: CachedBatch) -> dict:
         return _unwrap(m).loss(m(b.proposals, b.scene), b.future, b.future_mask)
 
     def validate(m: nn.Module) -> dict:
         r = evaluate_cache(m, cache, val, convention=convention, ks=(k,), batch_size=64,
-                           paired=False)
+                           paired=False, device=device)
         return {"val_minFDE": r["refined"]["minFDE"], "val_MR": r["refined"]["MR"],
                 "val_first_stage_minFDE": r["first_stage"]["minFDE"],
                 "val_first_stage_MR": r["first_stage"]["MR"]}
@@ -198,6 +213,8 @@ def train_head(cache: ProposalCache, out_dir: str | Path, hcfg: Any, tcfg: Train
         allow_extend=allow_extend)
     if val:
         head = load_head(best_dir)
+    elif device is not None:
+        head.to("cpu")
     _save_head(head.eval(), out / "trnet", cache)
     if val:
         atomic_write_text(out / "trnet" / "selection.json", json.dumps(selection, indent=2) + "\n")

@@ -28,6 +28,7 @@ import torch
 import torch.distributed as dist
 from torch import Tensor, nn
 
+from trnet.data.device import resolve_device
 from trnet.errors import ResumeError
 from trnet.io.atomic import atomic_write_text
 from trnet.io.checkpoint import load_strict, load_tensors, read_metadata, save_tensors
@@ -81,18 +82,30 @@ def dist_info() -> tuple[int, int]:
     return 0, 1
 
 
-def init_distributed() -> tuple[int, int, torch.device]:
-    """Initialise the process group when launched by ``torchrun`` (``WORLD_SIZE`` > 1)."""
+def init_distributed(device: str | torch.device | None = None, backend: str | None = None
+                     ) -> tuple[int, int, torch.device]:
+    """Initialise the process group when launched by ``torchrun`` (``WORLD_SIZE`` > 1) and
+    return ``(rank, world, device)``.
+
+    ``device`` (``--device``; default ``cpu``): on the CPU the group uses gloo; on CUDA it uses
+    nccl and each rank takes ``cuda:LOCAL_RANK`` (``cuda`` without an index; an explicit
+    ``cuda:N`` is kept as given, every rank on that GPU). ``backend`` overrides the choice
+    (``"gloo"`` with CUDA tensors, e.g. two ranks sharing one GPU, which nccl refuses)."""
+    dev = resolve_device(device)
     world = int(os.environ.get("WORLD_SIZE", "1"))
+    if dev.type == "cuda":
+        if dev.index is None:
+            dev = torch.device("cuda", int(os.environ.get("LOCAL_RANK", "0")) if world > 1 else 0)
+            dev = resolve_device(str(dev))  # cuda:LOCAL_RANK must exist
+        torch.cuda.set_device(dev)
     if world > 1 and not dist.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        dist.init_process_group(backend=backend)
+        chosen = backend or ("nccl" if dev.type == "cuda" else "gloo")
+        if dev.type == "cuda" and chosen == "nccl":
+            dist.init_process_group(backend=chosen, device_id=dev)
+        else:
+            dist.init_process_group(backend=chosen)
     rank, world = dist_info()
-    if torch.cuda.is_available():
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        torch.cuda.set_device(local)
-        return rank, world, torch.device("cuda", local)
-    return rank, world, torch.device("cpu")
+    return rank, world, dev
 
 
 def global_mean(parts: Iterable[tuple[Tensor, Tensor]]) -> Tensor:
@@ -261,8 +274,9 @@ def fit(module: nn.Module, loss_fn: Callable[[nn.Module, Any], dict],
         if rank == 0:
             print(f"resumed from {state_path} after epoch {meta['epoch']} (step {step})")
     runner: nn.Module = module
-    if world > 1:
-        device_ids = [torch.cuda.current_device()] if torch.cuda.is_available() else None
+    if world > 1:  # the module's own GPU (None: a CPU module, even on a machine with CUDA)
+        where = next((q.device for q in module.parameters()), torch.device("cpu"))
+        device_ids = [where] if where.type == "cuda" else None
         runner = nn.parallel.DistributedDataParallel(module, device_ids=device_ids,
                                                      find_unused_parameters=True)
     done = start_epoch
