@@ -155,7 +155,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--head", default=None, help="a TRNet folder (trnet.safetensors + config)")
     p.add_argument("--no-core", action="store_true", help="skip the tube and TRNet benchmarks")
     p.add_argument("--latency", action="store_true",
-                   help="p50/p99 at batch 1, one thread: eager edges/dense, torch.compile, "
+                   help="p50/p99 at batch 1, one thread: eager, torch.compile, "
                         ".pt2, onnxruntime (trnet bench --latency --no-core for that alone)")
     p.add_argument("--device", default="cpu",
                    help="cpu (default: the benchmarks above) or cuda / cuda:N: one table on that "
