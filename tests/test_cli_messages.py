@@ -155,3 +155,43 @@ def test_device_is_checked_in_one_line(command, capsys):
         assert main([*command, "--device", "cuda"]) == 2
         err = capsys.readouterr().err.strip()
         assert "\n" not in err and "--device" in err and "'cuda'" in err and "expected cpu" in err
+
+
+# --- numeric options: ranges checked, one line naming the option ---------------------------------
+@pytest.mark.parametrize("argv,option,expected", [
+    (["train", "--cache", "C", "--out", "O", "--batch-size", "-1"], "--batch-size", ">= 1"),
+    (["eval", "--cache", "C", "--head", "H", "--batch-size", "0"], "--batch-size", ">= 1"),
+    (["train", "--cache", "C", "--out", "O", "--val-fraction", "1"], "--val-fraction", "(0, 1)"),
+    (["train", "--cache", "C", "--out", "O", "--val-fraction", "2"], "--val-fraction", "(0, 1)"),
+    (["train", "--cache", "C", "--out", "O", "--val-fraction", "-0.5"], "--val-fraction",
+     "(0, 1)"),
+    (["train", "--cache", "C", "--out", "O", "--val-fraction", "0"], "--val-fraction", "(0, 1)"),
+    (["train", "--cache", "C", "--out", "O", "--epochs", "-3"], "--epochs", ">= 1"),
+    (["train", "--cache", "C", "--out", "O", "--lr", "nan"], "--lr", ">= 0"),
+    (["eval", "--cache", "C", "--head", "H", "--k", "0"], "--k", ">= 1"),
+    (["cache", "--adapter", "cv", "--data", "D", "--out", "O", "--limit", "x"], "--limit",
+     ">= 1"),
+])
+def test_a_numeric_option_out_of_range_is_one_line_naming_it(capsys, argv, option, expected):
+    with pytest.raises(SystemExit) as e:
+        build_parser().parse_args(argv)
+    assert e.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and f"argument {option}: expected" in err and expected in err, err
+    assert f"see trnet {argv[0]} --help" in err
+
+
+def test_k_above_the_number_of_modes_is_refused(tmp_path, capsys):
+    from helpers import make_cache
+
+    from trnet import TRNet, TRNetConfig
+
+    make_cache(tmp_path / "cache")  # 3 modes
+    TRNet(TRNetConfig(feature_dim=8, num_modes=3, horizon=6)).save_pretrained(tmp_path / "head")
+    code, _, err = run(capsys, "eval", "--cache", str(tmp_path / "cache"), "--head",
+                       str(tmp_path / "head"), "--k", "3", "--k", "4")
+    assert code == 2
+    assert "k (--k): expected at most the number of modes M=3, got 4" in err
+    code, out, _ = run(capsys, "eval", "--cache", str(tmp_path / "cache"), "--head",
+                       str(tmp_path / "head"), "--k", "3")
+    assert code == 0 and "minFDE3" in out

@@ -8,6 +8,7 @@
     trnet eval --adapter NAME|MODULE:CALLABLE --weights DIR --data SPEC [--map SPEC]
                --json OUT.json
     trnet eval --cache CACHE --head DIR --json OUT.json
+    trnet import --adapter pgp|hivt --official FILE --out DIR   the authors' weights as a folder
     trnet bench [--quick] [--latency] [--hivt-train 2 --data av1:DIR --map navmap:DIR]
     trnet bench --device cuda [--quick] [--json OUT.json]   one table on the GPU
     trnet export --head DIR --out FILE [--preset av1|nuscenes] [--targets index|mask] [--aot]
@@ -29,6 +30,7 @@ import json
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import NoReturn
 
 from trnet.adapter import check_adapter_name, load_first_stage
 from trnet.adapters.constant_velocity import load_first_stage as cv_first_stage
@@ -44,25 +46,71 @@ def _add_data_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     p.add_argument("--split", default="all", choices=("train", "heldout", "all"),
                    help="which scenes: the training part, the held-out part, or all (AV1: the "
                         "first 2,400 / last 500 ids)")
-    p.add_argument("--train-fraction", type=float, default=0.8,
+    p.add_argument("--train-fraction", type=fraction, default=0.8,
                    help="the training share for --split on sources other than full AV1")
-    p.add_argument("--limit", type=int, default=None,
+    p.add_argument("--limit", type=at_least(1), default=None,
                    help="read at most this many files (before the split)")
-    p.add_argument("--past", type=int, default=None,
+    p.add_argument("--past", type=at_least(1), default=None,
                    help="history steps incl. the current one (default: the weights', else 20)")
-    p.add_argument("--future", type=int, default=None,
+    p.add_argument("--future", type=at_least(1), default=None,
                    help="future steps (default: the weights', else 30)")
 
 
 def _add_train_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--epochs", type=int, default=64, help="epochs (the cosine schedule's length)")
-    p.add_argument("--batch-size", type=int, default=32, help="scenes per step")
-    p.add_argument("--lr", type=float, default=5e-4, help="AdamW learning rate")
-    p.add_argument("--weight-decay", type=float, default=1e-4, help="AdamW weight decay")
+    p.add_argument("--epochs", type=at_least(1), default=64,
+                   help="epochs (the cosine schedule's length)")
+    p.add_argument("--batch-size", type=at_least(1), default=32, help="scenes per step")
+    p.add_argument("--lr", type=non_negative, default=5e-4, help="AdamW learning rate")
+    p.add_argument("--weight-decay", type=non_negative, default=1e-4, help="AdamW weight decay")
     p.add_argument("--seed", type=int, default=0, help="seed of initialisation and shuffling")
     p.add_argument("--no-resume", action="store_true", help="ignore an existing train state")
     p.add_argument("--extend", action="store_true",
                    help="resume a finished or running run with more --epochs on purpose")
+
+
+class _Parser(argparse.ArgumentParser):
+    """Bad arguments are one line that names the option (and where the help is), not the usage
+    block and then the error."""
+
+    def error(self, message: str) -> NoReturn:
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def at_least(lo: int):  # type: ignore[no-untyped-def]
+    """An ``int`` option's type: an integer >= ``lo``, or a one-line refusal naming it."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {text!r}") from None
+        if v < lo:
+            raise argparse.ArgumentTypeError(f"expected an integer >= {lo}, got {v}")
+        return v
+
+    parse.__name__ = f"integer >= {lo}"
+    return parse
+
+
+def fraction(text: str) -> float:
+    """A fraction option's type: a number strictly between 0 and 1."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {text!r}") from None
+    if not 0.0 < v < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a number in (0, 1), got {v}")
+    return v
+
+
+def non_negative(text: str) -> float:
+    """A float option's type: a finite number >= 0."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not (v >= 0.0 and v != float("inf")):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {v}")
+    return v
 
 
 ADAPTER_HELP = ("the first stage: a bundled name (baseline, cv, hivt, pgp), or your own as "
@@ -73,7 +121,7 @@ ONNX_MODULES = ("onnx", "onnxscript")
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="trnet", description=__doc__,
+    parser = _Parser(prog="trnet", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     from trnet._version import __version__
 
@@ -90,7 +138,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --sim: retrain both stages from scratch on the simulated scenes")
     p.add_argument("--out", default="trnet-demo",
                    help="output folder for demo.png and results.json (default ./trnet-demo)")
-    p.add_argument("--epochs", type=int, default=None, help="with --train: epochs per stage")
+    p.add_argument("--epochs", type=at_least(1), default=None,
+                   help="with --train: epochs per stage")
     p.set_defaults(func=cmd_demo)
 
     p = sub.add_parser("train", help="train the built-in first stage, or a TRNet head on a cache")
@@ -105,9 +154,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="a head without proposal-level interaction attention")
     p.add_argument("--head-option", action="append", default=[], metavar="KEY=VALUE",
                    help="any TRNetConfig field, e.g. tube_radius=30 (JSON value)")
-    p.add_argument("--val-fraction", type=float, default=0.0,
+    p.add_argument("--val-fraction", type=fraction, default=None,
                    help="validation split that picks the kept epoch: this fraction of the "
-                        "cache (its last scenes); 0 (default): every 10th scene")
+                        "cache (its last scenes), in (0, 1); default: every 10th scene")
     p.add_argument("--device", default="cpu", help=DEVICE_HELP + " (under torchrun, cuda: "
                    "each rank on cuda:LOCAL_RANK, nccl)")
     p.set_defaults(func=cmd_train)
@@ -118,7 +167,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--weights", default=None,
                    help="a weights folder (weights.json, first_stage/); not for --adapter cv")
     p.add_argument("--out", required=True, help="the cache folder to write")
-    p.add_argument("--batch-size", type=int, default=32, help="scenes per first-stage batch")
+    p.add_argument("--batch-size", type=at_least(1), default=32,
+                   help="scenes per first-stage batch")
     _add_data_args(p)
     p.add_argument("--device", default="cpu", help=DEVICE_HELP + " (the first stage)")
     p.set_defaults(func=cmd_cache)
@@ -135,9 +185,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", default=None, help="write the result here")
     p.add_argument("--convention", default="argoverse", choices=("argoverse", "nuscenes"),
                    help="metric convention (docs/metrics.md)")
-    p.add_argument("--k", type=int, action="append", default=None,
+    p.add_argument("--k", type=at_least(1), action="append", default=None,
                    help="top-k (repeatable; the first is the headline). Default 6 and 1")
-    p.add_argument("--batch-size", type=int, default=32, help="scenes per batch")
+    p.add_argument("--batch-size", type=at_least(1), default=32, help="scenes per batch")
     _add_data_args(p, required=False)
     p.add_argument("--device", default="cpu", help=DEVICE_HELP)
     p.set_defaults(func=cmd_eval)
@@ -168,13 +218,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="FILE: writes FILE.pt2 and FILE.onnx")
     p.add_argument("--preset", default=None, choices=("av1", "nuscenes"),
                    help="dense-mode caps measured for that dataset (default: the head's)")
-    p.add_argument("--tube-k", type=int, default=None,
+    p.add_argument("--tube-k", type=at_least(1), default=None,
                    help="tube points kept per proposal (default: the preset's or the head's)")
-    p.add_argument("--group-k", type=int, default=None,
+    p.add_argument("--group-k", type=at_least(1), default=None,
                    help="neighbour proposals kept per proposal (default: the preset's)")
-    p.add_argument("--tube-candidates", type=int, default=None,
+    p.add_argument("--tube-candidates", type=at_least(1), default=None,
                    help="map points pre-selected per target before the exact tube test")
-    p.add_argument("--group-candidates", type=int, default=None,
+    p.add_argument("--group-candidates", type=at_least(1), default=None,
                    help="neighbour proposals pre-selected per target (shared by its modes)")
     p.add_argument("--targets", default="index", choices=("index", "mask"),
                    help="index: target_index/target_valid [B,T] in, [B,T,...] out (cost follows "
@@ -183,6 +233,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--aot", action="store_true",
                    help="also FILE_aot.pt2: the program compiled by AOTInductor (C++, no Python)")
     p.set_defaults(func=cmd_export)
+
+    p = sub.add_parser("import", help="an official PGP/HiVT checkpoint as a trnet weights folder "
+                                      "(first_stage/ and weights.json; no trnet/ head)")
+    p.add_argument("--adapter", required=True, choices=("pgp", "hivt"),
+                   help="whose checkpoint: pgp (the .tar with model_state_dict, or a state "
+                        "dict) or hivt (the Lightning .ckpt)")
+    p.add_argument("--official", required=True, metavar="FILE",
+                   help="the official checkpoint (read with torch.load(weights_only=True))")
+    p.add_argument("--out", required=True, help="the weights folder to write (new or empty)")
+    p.set_defaults(func=cmd_import)
 
     try:
         from trnet.cli.data import add_data_parser
@@ -261,7 +321,7 @@ def cmd_train(args: argparse.Namespace) -> int:
             overrides[k] = json.loads(v)
         hcfg = training_jobs.head_config_for(cache, **overrides)
         n = len(cache)
-        n_val = round(n * args.val_fraction)
+        n_val = round(n * args.val_fraction) if args.val_fraction else 0
         idx = list(range(n - n_val))
         training_jobs.train_head(cache, args.out, hcfg, tcfg, indices=idx,
                         val_indices=list(range(n - n_val, n)) or None,
@@ -378,8 +438,12 @@ def cmd_eval(args: argparse.Namespace) -> int:
             first = cv_first_stage(None, info["past"], info["future"], dt=scenes[0].dt)
         if args.head:
             head = TRNet.from_pretrained(args.head)
-        elif args.weights:
+        elif args.weights and (Path(args.weights) / "trnet").is_dir():
             head = TRNet.from_pretrained(Path(args.weights) / "trnet")
+        elif args.weights:  # e.g. a folder from `trnet import`: no head to compare against
+            print(f"trnet eval: {Path(args.weights) / 'trnet'} not found: evaluating the first "
+                  "stage alone (pass --head DIR for a TRNet head)", file=sys.stderr)
+            head = None
         else:
             head = None  # --adapter cv alone: the floor's own table
         result = ev.evaluate_two_stage(first, head, scenes, convention=args.convention, ks=ks,
@@ -389,6 +453,15 @@ def cmd_eval(args: argparse.Namespace) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result, indent=2) + "\n")
         print(f"wrote {args.json}")
+    return 0
+
+
+def cmd_import(args: argparse.Namespace) -> int:
+    from trnet.io.official import import_official
+
+    info = import_official(args.adapter, args.official, args.out)
+    print(f"wrote {args.out} ({args.adapter}, {info['official']['file']} sha256 "
+          f"{info['official']['sha256']})")
     return 0
 
 
