@@ -191,7 +191,8 @@ def test_k_above_the_number_of_modes_is_refused(tmp_path, capsys):
     code, _, err = run(capsys, "eval", "--cache", str(tmp_path / "cache"), "--head",
                        str(tmp_path / "head"), "--k", "3", "--k", "4")
     assert code == 2
-    assert "k (--k): expected at most the number of modes M=3, got 4" in err
+    assert f"--k: expected at most the number of modes of the cache {tmp_path / 'cache'} (3), " \
+           "got 4" in err
     code, out, _ = run(capsys, "eval", "--cache", str(tmp_path / "cache"), "--head",
                        str(tmp_path / "head"), "--k", "3")
     assert code == 0 and "minFDE3" in out

@@ -406,6 +406,15 @@ def cmd_cache(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_k(ks: Sequence[int] | None, num_modes: int, what: str) -> None:
+    """An explicit ``--k`` above the number of modes would report minFDE7 of 6 modes as
+    minFDE6: refused, naming the option."""
+    over = [k for k in ks or () if k > num_modes]
+    if over:
+        raise ValueError(f"--k: expected at most the number of modes of {what} "
+                         f"({num_modes}), got {', '.join(map(str, over))}")
+
+
 def cmd_eval(args: argparse.Namespace) -> int:
     from trnet.model.trnet import TRNet
 
@@ -422,6 +431,7 @@ def cmd_eval(args: argparse.Namespace) -> int:
         cache = ProposalCache(args.cache)
         head = TRNet.from_pretrained(args.head)
         warn_if_other_first_stage(args.head, cache)
+        _check_k(args.k, cache.index["num_modes"], f"the cache {args.cache}")
         result = ev.evaluate_cache(head, cache, convention=args.convention, ks=ks,
                                      batch_size=args.batch_size, device=device)
     else:
@@ -446,6 +456,8 @@ def cmd_eval(args: argparse.Namespace) -> int:
             head = None
         else:
             head = None  # --adapter cv alone: the floor's own table
+        if head is not None:  # (the first stage alone: its mode count shows only when it runs)
+            _check_k(args.k, head.config.num_modes, "the head")
         result = ev.evaluate_two_stage(first, head, scenes, convention=args.convention, ks=ks,
                                          batch_size=args.batch_size, device=device)
     print(ev.format_table(result))

@@ -199,11 +199,6 @@ def format_paired(paired: dict) -> str:
 
 
 def _update(ms: dict[int, ForecastMetrics], traj, scores, future, fmask, tmask) -> None:  # type: ignore
-    M = traj.shape[-3]
-    over = [k for k in ms if k > M]
-    if over:  # minFDE7 of 6 modes would silently be minFDE6
-        raise ValueError(f"k (--k): expected at most the number of modes M={M}, got "
-                         f"{', '.join(map(str, over))}")
     t, s, f, m = _target_samples(traj, scores, future, fmask, tmask)
     if t.device.type != "cpu":  # the metrics (and their bootstrap) are kept on the CPU
         t, s, f, m = t.cpu(), s.cpu(), f.cpu(), m.cpu()
