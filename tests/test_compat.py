@@ -68,3 +68,17 @@ def test_python_dash_m_on_an_old_path_runs_the_new_main():
 def test_wrap_is_one_function():
     assert trnet.TRNet.wrap.__func__.__doc__ == trnet.wrap.__doc__
     assert trnet.tube_mask is importlib.import_module("trnet.model.masks").tube_mask
+
+
+def test_the_old_model_module_names_are_all_still_there():
+    """``trnet.model`` was one module: every public name it held still imports from it."""
+    import trnet.head
+    import trnet.model as m
+
+    for name in ("TRNet", "RefinementStage", "ModeScorer", "GatedCrossAttention",
+                 "TubeQuerySceneAttention", "ProposalInteractionAttention", "mlp", "rotation",
+                 "to_local", "to_scene", "target_bytes", "num_parameters"):
+        assert hasattr(m, name), name
+    for name in ("zero_padding", "check_sizes", "check_future", "scatter_targets"):
+        with pytest.warns(DeprecationWarning, match=f"trnet.model.{name} moved to trnet.head"):
+            assert getattr(m, name) is getattr(trnet.head, name)
