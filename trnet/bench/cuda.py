@@ -23,13 +23,9 @@ from pathlib import Path
 
 import torch
 
-from trnet.bench.timing import Stopwatch, ratio
+from trnet.bench.suite import bench_cache
+from trnet.bench.timing import Stopwatch, percentiles, ratio, synchronize
 from trnet.data.device import to_device
-
-
-def synchronize(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize(device)
 
 
 def machine_name(device: torch.device) -> str:
@@ -40,19 +36,15 @@ def machine_name(device: torch.device) -> str:
     return f"CPU ({platform.processor() or platform.machine()}, {torch.get_num_threads()} threads)"
 
 
-def _percentiles(call: Callable[[], object], device: torch.device, repeat: int,
-                 warmup: int = 2) -> dict:
-    for _ in range(warmup):
-        call()
-    synchronize(device)
-    wall = []
-    for _ in range(repeat):
-        with Stopwatch() as w:
-            call()
-            synchronize(device)
-        wall.append(w.seconds * 1e3)
-    t = torch.tensor(wall, device="cpu")
-    return {"p50_ms": float(t.quantile(0.5)), "p99_ms": float(t.quantile(0.99)), "repeat": repeat}
+def _synced(call: Callable[[], object], device: torch.device) -> Callable[[], object]:
+    """``call`` then :func:`synchronize`: the one timer (:func:`trnet.bench.timing.percentiles`)
+    then times the device's work, not its launch."""
+    def run() -> object:
+        out = call()
+        synchronize(device)
+        return out
+
+    return run
 
 
 def bench_latency(device: torch.device, scenes: Sequence[tuple] | None = None,
@@ -118,8 +110,8 @@ def bench_latency(device: torch.device, scenes: Sequence[tuple] | None = None,
                         with Stopwatch() as w:
                             call()
                             synchronize(device)
-                        rows[mode] = {"first_call_s": w.seconds, **_percentiles(call, device,
-                                                                                 reps)}
+                        timed = percentiles(_synced(call, device), reps)
+                        rows[mode] = {"first_call_s": w.seconds, **timed}
                     except Exception as e:  # noqa: BLE001
                         rows[mode] = {"skipped": f"{type(e).__name__}: {str(e)[:200]}"}
             base = rows["eager"].get("p50_ms")
@@ -151,59 +143,6 @@ def synthetic_cache(directory: Path, batches: int = 8, B: int = 32, N: int = 40,
                    [f"synthetic-{k}-{b}" for b in range(B)])
 
     return write_cache(gen(), directory, meta={"what": "trnet bench synthetic cache"})
-
-
-def bench_head_on_cache(device: torch.device, cache_dir: str | Path, head_dir: str | None = None,
-                        batch_size: int = 32, max_batches: int = 8, log=print) -> dict:  # type: ignore[no-untyped-def]
-    """Scenes/s of a head's inference and training steps (AdamW, lr 0) on a cache, read from
-    the memory-mapped shards and moved to ``device`` through pinned memory."""
-    from trnet.io.cache import ProposalCache
-    from trnet.model.trnet import TRNet, TRNetConfig
-
-    cache = ProposalCache(cache_dir)
-    if head_dir:
-        head = TRNet.from_pretrained(head_dir)
-    else:
-        i = cache.index
-        torch.manual_seed(0)
-        head = TRNet(TRNetConfig(feature_dim=i["feature_dim"], num_modes=i["num_modes"],
-                                 horizon=i["horizon"]))
-    head.to(device)
-    idx = list(range(min(len(cache), batch_size * max_batches)))
-    opt = torch.optim.AdamW(head.parameters(), lr=0.0)
-
-    def infer() -> int:
-        head.eval()
-        n = 0
-        with torch.no_grad():
-            for b in cache.batches(batch_size, idx, device=device):
-                head(b.proposals, b.scene)
-                n += b.proposals.batch_size
-        synchronize(device)
-        return n
-
-    def train() -> int:
-        head.train()
-        n = 0
-        for b in cache.batches(batch_size, idx, device=device):
-            opt.zero_grad(set_to_none=True)
-            head.loss(head(b.proposals, b.scene), b.future, b.future_mask)["total"].backward()
-            opt.step()
-            n += b.proposals.batch_size
-        synchronize(device)
-        return n
-
-    train()  # warm-up (kernels, allocator)
-    with Stopwatch() as w_inf:
-        n = infer()
-    with Stopwatch() as w_tr:
-        train()
-    out = {"cache": str(cache_dir), "scenes": n, "batch_size": batch_size,
-           "inference_scenes_per_s": n / w_inf.seconds, "train_scenes_per_s": n / w_tr.seconds}
-    log(f"  head on a cache ({n} scenes, batch {batch_size}): inference "
-        f"{out['inference_scenes_per_s']:9.1f} scenes/s | training "
-        f"{out['train_scenes_per_s']:9.1f} scenes/s")
-    return out
 
 
 def bench_hivt_train(device: torch.device, steps: int = 6, warmup: int = 2,
@@ -287,8 +226,9 @@ def run(device: str | torch.device, quick: bool = False, json_path: str | None =
         else:
             kw = {} if cache_batches is None else {"N": 6, "L": 64, "D": 16}
             where = synthetic_cache(Path(tmp) / "cache", batches=n_batches, B=batch_size, **kw)
-        results["cache"] = bench_head_on_cache(dev, where, head, batch_size=batch_size,
-                                               max_batches=n_batches, log=log)
+        results["cache"] = bench_cache(str(where), head, batch_size=batch_size,
+                                       max_batches=n_batches, log=log, device=dev,
+                                       warmup=True)
     log("3. HiVT-64 training steps")
     steps = hivt_steps or (3 if quick else 10)
     results["hivt_train"] = bench_hivt_train(dev, steps=steps, warmup=1 if quick else 2,

@@ -10,7 +10,7 @@ from pathlib import Path
 import torch
 
 from trnet.bench.synthetic import av_like_proposals, random_scene
-from trnet.bench.timing import Stopwatch, best_of, peak_extra_memory, ratio
+from trnet.bench.timing import Stopwatch, best_of, peak_extra_memory, ratio, synchronize
 from trnet.model.masks import tube_mask, tube_mask_reference
 
 
@@ -102,25 +102,40 @@ def bench_trnet(B=32, N=40, L=3000, M=6, F=30, D=128, targets="one", log=print) 
     return out
 
 
-def bench_cache(cache_dir: str, head_dir: str, batch_size: int = 32, max_batches: int = 20,
-                log=print) -> dict:
+def bench_cache(cache_dir: str, head_dir: str | None, batch_size: int = 32,
+                max_batches: int = 20, log=print, device: torch.device | None = None,
+                warmup: bool = False) -> dict:
     """Throughput of a TRNet head on cached proposals: inference (no grad, eval mode) and
-    training steps (forward, loss, backward, AdamW step), in scenes per second, over the first
-    ``max_batches`` batches of the cache (reading from the memory-mapped shards included)."""
+    training steps (forward, loss, backward, AdamW step at lr 0), in scenes per second, over the
+    first ``max_batches`` batches of the cache (reading from the memory-mapped shards included).
+    ``head_dir=None``: a fresh head of the cache's sizes (seed 0). ``device``: the head runs
+    there and the batches are moved there (pinned memory for CUDA), each pass synchronised;
+    ``warmup``: one training pass first (kernels, allocator)."""
+    from trnet.config import TRNetConfig
     from trnet.io.cache import ProposalCache
     from trnet.model.trnet import TRNet
 
     cache = ProposalCache(cache_dir)
-    head = TRNet.from_pretrained(head_dir)
+    if head_dir:
+        head = TRNet.from_pretrained(head_dir)
+    else:
+        i = cache.index
+        torch.manual_seed(0)
+        head = TRNet(TRNetConfig(feature_dim=i["feature_dim"], num_modes=i["num_modes"],
+                                 horizon=i["horizon"]))
+    if device is not None:
+        head.to(device)
     idx = list(range(min(len(cache), batch_size * max_batches)))
 
     def infer() -> int:
         head.eval()
         n = 0
         with torch.no_grad():
-            for b in cache.batches(batch_size, idx):
+            for b in cache.batches(batch_size, idx, device=device):
                 head(b.proposals, b.scene)
                 n += b.proposals.batch_size
+        if device is not None:
+            synchronize(device)
         return n
 
     opt = torch.optim.AdamW(head.parameters(), lr=0.0)  # lr 0: the weights stay as loaded
@@ -128,13 +143,17 @@ def bench_cache(cache_dir: str, head_dir: str, batch_size: int = 32, max_batches
     def train() -> int:
         head.train()
         n = 0
-        for b in cache.batches(batch_size, idx):
+        for b in cache.batches(batch_size, idx, device=device):
             opt.zero_grad(set_to_none=True)
             head.loss(head(b.proposals, b.scene), b.future, b.future_mask)["total"].backward()
             opt.step()
             n += b.proposals.batch_size
+        if device is not None:
+            synchronize(device)
         return n
 
+    if warmup:
+        train()
     with Stopwatch() as w_inf:
         n = infer()
     with Stopwatch() as w_tr:

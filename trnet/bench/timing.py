@@ -108,3 +108,9 @@ def peak_extra_memory(fn: Callable[[], object]) -> tuple[object, float]:
     out = fn()
     peak = _rss_kib("VmHWM")
     return out, max(0.0, (peak - before) / 1024)
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for ``device``'s queued work (a no-op off CUDA), so that a timer measures it."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
